@@ -49,7 +49,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     root = args.bundle
     if root is None:
-        from perception.synth.generate import SynthParams, synthesize
+        from mission.sim.synth.generate import SynthParams, synthesize
 
         root = Path(tempfile.mkdtemp(prefix="bench_seg_")) / "culvert"
         synthesize(SynthParams(scene="culvert", seed=0, altitude=20, frames=args.frames), root)

@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 
-from perception.synth import SynthParams, synthesize_with_stats
-from perception.synth.generate import camera_for, plan_scene
-from perception.synth.render import Renderer, RenderOptions
+from mission.sim.synth import SynthParams, synthesize_with_stats
+from mission.sim.synth.generate import camera_for, plan_scene
+from mission.sim.synth.render import Renderer, RenderOptions
 
 
 def main() -> None:

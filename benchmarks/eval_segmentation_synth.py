@@ -72,7 +72,7 @@ def main() -> None:
     ap.add_argument("--no-recon", action="store_true", help="segment without the geometry (colour cues only)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    from perception.synth.generate import SynthParams, synthesize
+    from mission.sim.synth.generate import SynthParams, synthesize
 
     cfg = SegmentationConfig(**({"keyframe_delta": args.delta} if args.delta is not None else {}),
                              terrain_model=args.model)

@@ -23,7 +23,7 @@ from mission.pipeline import run_survey
 from perception.config import Config
 from perception.groundtruth import read_terrain
 from perception.maps_io import load_maps_npz
-from perception.synth import SCENE_KINDS, SynthParams, synthesize
+from mission.sim.synth import SCENE_KINDS, SynthParams, synthesize
 from planner.zone_metrics import zone_safety_metrics
 from planner.zones import rank_zones
 

@@ -7,7 +7,7 @@ import pytest
 
 from mission.pipeline import run_survey
 from perception.errors import InputError, NoSafeZone
-from perception.synth.generate import SynthParams, synthesize
+from mission.sim.synth.generate import SynthParams, synthesize
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ from mission.sim.camera import FrameWriter, load_scene_view
 from perception.bundle import read_bundle
 from perception.errors import InputError
 from perception.groundtruth import read_poses_csv
-from perception.synth.generate import SynthParams, synthesize
+from mission.sim.synth.generate import SynthParams, synthesize
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ from perception import atomic
 from perception.bundle import BundleWriter, SurveyMeta, read_bundle
 from perception.errors import InputError
 from perception.groundtruth import read_depth, read_label, read_poses_csv
-from perception.synth.generate import SynthParams, synthesize
+from mission.sim.synth.generate import SynthParams, synthesize
 from perception.types import CameraModel
 
 

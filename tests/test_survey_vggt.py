@@ -12,7 +12,7 @@ import pytest
 
 from mission.cli import main
 from perception.groundtruth import read_poses_csv
-from perception.synth.generate import SynthParams, synthesize
+from mission.sim.synth.generate import SynthParams, synthesize
 from tests.conftest import SHARED_DATA
 
 VECTORS = SHARED_DATA / "vggt_vectors"

@@ -12,7 +12,7 @@ from perception.bundle import read_bundle
 from perception.errors import InputError
 from perception.geometry import pose_inverse
 from perception.groundtruth import read_depth, read_label, read_poses_csv, read_scene, read_terrain
-from perception.synth import (
+from mission.sim.synth import (
     T_BODY_CAMERA,
     SynthParams,
     make_scene,
@@ -20,7 +20,7 @@ from perception.synth import (
     synthesize,
     traversability_truth,
 )
-from perception.synth.generate import camera_for, plan_scene
+from mission.sim.synth.generate import camera_for, plan_scene
 
 SMALL = dict(width=160, height=120, frames=5, altitude=15.0, path_m=12.0)
 
@@ -253,7 +253,7 @@ def test_cli_writes_a_bundle(tmp_path: Path, capsys: pytest.CaptureFixture[str])
 
 
 def test_scene_rebuilt_from_bundle(bundle: Path) -> None:
-    from perception.synth import scene_from_bundle
+    from mission.sim.synth import scene_from_bundle
 
     scene, _ = plan_scene(SynthParams(scene="culvert", seed=3, **SMALL))
     again = scene_from_bundle(bundle)
@@ -264,7 +264,7 @@ def test_scene_rebuilt_from_bundle(bundle: Path) -> None:
 
 @pytest.mark.parametrize("pattern", ["line", "serpentine", "lawnmower"])
 def test_flight_patterns(pattern: str) -> None:
-    from perception.synth import FlightSpec, fly_survey
+    from mission.sim.synth import FlightSpec, fly_survey
 
     f = fly_survey(FlightSpec((0.0, 0.0), 0.7, 20.0, frames=40, path_m=40.0, pattern=pattern, wind_m=0.3, seed=1))
     centres = f.T_wc[:, :3, 3]

@@ -61,7 +61,7 @@ def _free_udp_port() -> int:
 
 
 def _synth(out: Path, seed: int, frames: int) -> Path:
-    from perception.synth.generate import SynthParams, synthesize
+    from mission.sim.synth.generate import SynthParams, synthesize
 
     scene = out / "scene"
     if scene.exists():

@@ -6,7 +6,7 @@ import argparse
 
 from tqdm import tqdm
 
-from perception.synth import SCENE_KINDS, SynthParams, synthesize_with_stats
+from mission.sim.synth import SCENE_KINDS, SynthParams, synthesize_with_stats
 
 __all__ = ["register", "run"]
 

@@ -1,10 +1,10 @@
 """The simulated vehicle's camera: the scene it flies over and frames rendered at its pose.
 
 A scene is a synth bundle (``dropzone synth`` output: ``groundtruth/scene.json`` regenerates the
-exact terrain with :func:`perception.synth.scene.make_scene`; ``camera.json`` and ``survey.json``
+exact terrain with :func:`mission.sim.synth.scene.make_scene`; ``camera.json`` and ``survey.json``
 give the camera and the geodetic origin) or a scene kind (``culvert``, ``vent``, ``field``,
 optionally ``kind:seed``) generated on the spot. Frames come from
-:func:`perception.synth.render.render_view` at ``T_wc = T_world_body @ T_body_camera`` (world
+:func:`mission.sim.synth.render.render_view` at ``T_wc = T_world_body @ T_body_camera`` (world
 ENU, OpenCV camera) and are written atomically (temp file + rename) as ``NNNNNN.png`` into the
 frames folder that the daemon's ``dir:`` camera source watches; optionally each with a sidecar
 ground truth (true pose, depth, labels) in a separate folder (:mod:`mission.sim.truth`).
@@ -24,9 +24,9 @@ from perception import atomic
 from perception.bundle import read_camera
 from perception.errors import InputError
 from perception.groundtruth import read_poses_csv, read_scene, write_poses_csv
-from perception.synth.generate import SynthParams, camera_for
-from perception.synth.render import RenderOptions, render_view
-from perception.synth.scene import SCENE_KINDS, SynthScene, make_scene
+from mission.sim.synth.generate import SynthParams, camera_for
+from mission.sim.synth.render import RenderOptions, render_view
+from mission.sim.synth.scene import SCENE_KINDS, SynthScene, make_scene
 from perception.types import CameraModel
 
 __all__ = ["SceneView", "load_scene_view", "FrameWriter"]

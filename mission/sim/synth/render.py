@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from perception.errors import InputError
-from perception.synth.scene import SynthScene
+from mission.sim.synth.scene import SynthScene
 from perception.types import CameraModel
 
 __all__ = ["Renderer", "RenderOptions", "render_view"]

@@ -20,7 +20,7 @@ from scipy import ndimage
 
 from perception import atomic
 from perception.errors import InputError
-from perception.synth.scene import SynthScene
+from mission.sim.synth.scene import SynthScene
 
 __all__ = [
     "TraversabilityCriteria",

@@ -1,8 +1,8 @@
 """Synthetic survey generator: procedural scenes, a pinhole height-field renderer, survey
 flights with noisy odometry, and bundles with ground truth (``dropzone synth``)."""
 
-from perception.synth.flight import T_BODY_CAMERA, FlightSpec, SurveyFlight, fly_survey, noisy_odometry
-from perception.synth.generate import (
+from mission.sim.synth.flight import T_BODY_CAMERA, FlightSpec, SurveyFlight, fly_survey, noisy_odometry
+from mission.sim.synth.generate import (
     SynthParams,
     SynthResult,
     camera_for,
@@ -11,9 +11,9 @@ from perception.synth.generate import (
     synthesize,
     synthesize_with_stats,
 )
-from perception.synth.render import Renderer, RenderOptions, render_view
-from perception.synth.scene import SCENE_KINDS, SynthScene, make_scene
-from perception.synth.truth import TraversabilityCriteria, traversability_truth
+from mission.sim.synth.render import Renderer, RenderOptions, render_view
+from mission.sim.synth.scene import SCENE_KINDS, SynthScene, make_scene
+from mission.sim.synth.truth import TraversabilityCriteria, traversability_truth
 
 __all__ = [
     "SCENE_KINDS",

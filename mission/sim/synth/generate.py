@@ -27,10 +27,10 @@ from perception.bundle import BundleWriter, SurveyMeta
 from perception.errors import InputError
 from perception.geometry import enu_to_geodetic
 from perception.groundtruth import read_scene, write_poses_csv
-from perception.synth.flight import T_BODY_CAMERA, FlightPattern, FlightSpec, SurveyFlight, fly_survey, noisy_odometry
-from perception.synth.render import Renderer, RenderOptions
-from perception.synth.scene import SCENE_KINDS, SynthScene, make_scene
-from perception.synth.truth import (
+from mission.sim.synth.flight import T_BODY_CAMERA, FlightPattern, FlightSpec, SurveyFlight, fly_survey, noisy_odometry
+from mission.sim.synth.render import Renderer, RenderOptions
+from mission.sim.synth.scene import SCENE_KINDS, SynthScene, make_scene
+from mission.sim.synth.truth import (
     TraversabilityCriteria,
     downsample_truth,
     traversability_truth,

@@ -26,7 +26,7 @@ import numpy as np
 from scipy import ndimage
 
 from perception.errors import InputError
-from perception.synth.noise import blob_mask, fbm, smoothstep, speckle, value_noise
+from mission.sim.synth.noise import blob_mask, fbm, smoothstep, speckle, value_noise
 
 __all__ = ["SynthScene", "SceneKind", "SCENE_KINDS", "make_scene", "HAZARD_RADIUS_M"]
 
