@@ -6,12 +6,14 @@ relative to home).  Sequence: [home (ArduPilot only, seq 0)] then per waypoint a
 ``DO_CHANGE_SPEED`` when the speed changes and a ``NAV_WAYPOINT``; the last waypoint (the hover
 point above the zone) becomes ``NAV_LOITER_TIME``; then the deployment: ``DO_WINCH`` (lower the
 UGV by ``winch_length_m``) followed by a ``NAV_LOITER_TIME`` that holds while the cable pays out,
-or ``NAV_LAND`` at the zone.  Parameters ArduPilot reads are never NaN (it rejects such items).
+or ``NAV_LAND`` at the zone.  Parameters ArduPilot reads are never NaN (it rejects such items);
+hold and loiter times are whole seconds, rounded up (ArduPilot stores no fraction, and a vehicle
+must never hold shorter than planned); no parameter an autopilot drops (a waypoint's acceptance
+radius, see :mod:`mission.autopilot_storage`) is sent as if it took effect.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +25,6 @@ from perception.types import MissionPlan
 __all__ = [
     "MissionItem",
     "plan_to_items",
-    "items_match",
     "MAV_CMD_NAV_WAYPOINT",
     "MAV_CMD_NAV_LOITER_TIME",
     "MAV_CMD_NAV_LAND",
@@ -64,25 +65,9 @@ class MissionItem:
     autocontinue: int = 1
     mission_type: int = 0
 
-    def fields(self) -> tuple:
-        """Wire fields compared on read-back, floats rounded to float32 as MAVLink carries them."""
-        f32 = [float(np.float32(v)) for v in (self.param1, self.param2, self.param3, self.param4, self.z)]
-        return (self.seq, self.frame, self.command, *f32[:4], int(self.x), int(self.y), f32[4], self.autocontinue)
 
-
-def _same(a: object, b: object) -> bool:
-    if isinstance(a, float) and isinstance(b, float):
-        return (math.isnan(a) and math.isnan(b)) or a == b
-    return a == b
-
-
-def items_match(sent: MissionItem, got: MissionItem) -> str:
-    """'' when ``got`` (read back) carries ``sent``; else which field differs and how."""
-    names = ("seq", "frame", "command", "param1", "param2", "param3", "param4", "x", "y", "z", "autocontinue")
-    for name, a, b in zip(names, sent.fields(), got.fields(), strict=True):
-        if not _same(a, b):
-            return f"item {sent.seq}: {name} sent {a!r}, read back {b!r}"
-    return ""
+def _whole_seconds(t: float) -> float:
+    return float(np.ceil(max(float(t), 0.0) - 1e-9))
 
 
 def plan_to_items(
@@ -139,10 +124,10 @@ def plan_to_items(
             add(frame=MAV_FRAME_MISSION, command=MAV_CMD_DO_CHANGE_SPEED, param1=SPEED_TYPE_GROUND, param2=speed,
                 param3=-1.0, param4=0.0)
         common = dict(frame=MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=int(lat_e7[i]), y=int(lon_e7[i]), z=float(alt_rel[i]))
-        hold = max(float(wp.hold_s), 0.0)
+        hold = _whole_seconds(wp.hold_s)
         if i == last:
             # The hover point: loiter there (param4 = 0: ArduPilot rejects NaN x-track).
-            add(command=MAV_CMD_NAV_LOITER_TIME, param1=max(hold, settle_s), param2=0.0, param3=0.0, param4=0.0,
+            add(command=MAV_CMD_NAV_LOITER_TIME, param1=max(hold, _whole_seconds(settle_s)), param2=0.0, param3=0.0, param4=0.0,
                 **common)
         else:
             add(command=MAV_CMD_NAV_WAYPOINT, param1=hold, param2=0.0, param3=0.0, param4=0.0, **common)
@@ -150,7 +135,7 @@ def plan_to_items(
     if action == "winch":
         add(frame=MAV_FRAME_MISSION, command=MAV_CMD_DO_WINCH, param1=1.0, param2=WINCH_RELATIVE_LENGTH_CONTROL,
             param3=float(winch_length_m), param4=float(winch_rate_m_s))
-        add(command=MAV_CMD_NAV_LOITER_TIME, param1=float(winch_length_m / winch_rate_m_s + settle_s), param4=0.0,
+        add(command=MAV_CMD_NAV_LOITER_TIME, param1=_whole_seconds(winch_length_m / winch_rate_m_s + settle_s), param4=0.0,
             z=float(alt_rel[-1]), **hover)
     else:
         zone_xy = pos[-1, :2] if plan.zone is None else np.asarray(plan.zone.xyz, dtype=np.float64)[:2]

@@ -4,8 +4,13 @@ Upload: ``MISSION_COUNT`` → answer each ``MISSION_REQUEST_INT`` *or* ``MISSION
 (ArduPilot sends the latter) with ``MISSION_ITEM_INT`` → ``MISSION_ACK``.  Requests may repeat
 or come out of order (lost packets, retries): every in-range request is answered.  When nothing
 arrives for ``item_timeout_s`` the last message is resent, up to ``retries`` times in a row.
-Read-back: ``MISSION_REQUEST_LIST`` → ``MISSION_COUNT`` → ``MISSION_REQUEST_INT`` per item,
-compared field by field with what was sent (ArduPilot's seq 0, home, is not compared).
+Read-back: ``MISSION_REQUEST_LIST`` → ``MISSION_COUNT`` → ``MISSION_REQUEST_INT`` for 0, 1, 2, …
+strictly in order (PX4 and MAVSDK refuse a request out of sequence): a lost reply is answered by
+asking for the same item again; a transaction the autopilot abandoned restarts from seq 0,
+keeping what already arrived.  The read-back is compared by meaning with what was sent, through
+the autopilot's storage table (:mod:`mission.autopilot_storage`: ArduPilot folds frames,
+truncates altitude to centimetres and rewrites some parameters); ArduPilot's seq 0, home, is
+its own and not compared.
 
 A failed upload never leaves a partial mission: the autopilot only replaces its mission on
 the final ACK, so with ``on_failure="keep"`` the previous mission stays.  When every item was
@@ -23,7 +28,8 @@ from dataclasses import dataclass, field
 
 from mission.link import MavlinkLink
 from mission.mavlink_env import mavlink2 as mavlink
-from mission.mission_items import MissionItem, items_match
+from mission.autopilot_storage import AutopilotStorage, storage_for
+from mission.mission_items import MissionItem
 from perception.errors import LinkError, UploadFailed
 
 __all__ = ["UploadReport", "MissionClient"]
@@ -38,8 +44,10 @@ class UploadReport:
     """Outcome of :meth:`MissionClient.upload_and_verify`.
 
     ``previous_mission`` is "replaced" on success, else "kept" or "cleared" (or "unknown" when
-    clearing failed too).  ``resends`` counts timeouts that made us resend; ``duplicates``
-    requests for an item already sent.
+    clearing failed too).  ``resends`` counts every message sent again after a timeout (upload,
+    read-back and the confirming read-back after a lost ACK); ``duplicates`` requests for an item
+    already sent.  ``not_honoured`` lists parameters sent that this autopilot does not store as
+    sent (they do not take effect); missions built by :func:`plan_to_items` send none.
     """
 
     ok: bool
@@ -54,6 +62,8 @@ class UploadReport:
     started: bool = False
     mismatches: tuple[str, ...] = field(default_factory=tuple)
     ack_lost: bool = False
+    autopilot: str = "exact"
+    not_honoured: tuple[str, ...] = field(default_factory=tuple)
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -63,14 +73,25 @@ class MissionClient:
     """Mission protocol towards the link's autopilot."""
 
     def __init__(self, link: MavlinkLink, item_timeout_s: float = 1.0, retries: int = 5,
-                 on_failure: str = "keep") -> None:
+                 on_failure: str = "keep", storage: AutopilotStorage | None = None) -> None:
         if on_failure not in ("keep", "clear"):
             raise ValueError(f"on_failure must be 'keep' or 'clear', got {on_failure!r}")
         self.link = link
         self.item_timeout_s = item_timeout_s
         self.retries = retries
         self.on_failure = on_failure
+        self._storage = storage
         self.items_requested = 0  # distinct items the autopilot asked for in the last upload
+        self.resends = 0  # messages sent again after a timeout, since the last upload began
+        self.duplicates = 0  # requests for an item already sent, since the last upload began
+
+    @property
+    def storage(self) -> AutopilotStorage:
+        """The storage table: the one given, else the one of the autopilot found by heartbeat."""
+        if self._storage is not None:
+            return self._storage
+        ap = self.link.autopilot
+        return storage_for(ap.flavour if ap is not None else "generic")
 
     def _from_target(self, msg) -> bool:
         tsys, tcomp = self.link.target
@@ -92,7 +113,7 @@ class MissionClient:
         n = len(items)
         count_msg = self.link.mav.mission_count_encode(tsys, tcomp, n, 0)
         sent: set[int] = set()
-        resends = duplicates = misses = 0
+        misses = 0
         last = count_msg
         self.items_requested = 0
         types = {"MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"}
@@ -106,14 +127,14 @@ class MissionClient:
                         self._cancel()
                         got = f"{len(sent)}/{n} items requested"
                         raise UploadFailed(f"mission upload timed out ({got}, {self.retries} resends)")
-                    resends += 1
+                    self.resends += 1
                     self.link.send(last)
                     continue
                 misses = 0
                 if msg.get_type() == "MISSION_ACK":
                     if msg.type == mavlink.MAV_MISSION_ACCEPTED:
                         if n - 1 in sent:
-                            return resends, duplicates
+                            return self.resends, self.duplicates
                         continue  # a stale ACK from an earlier transaction
                     raise UploadFailed(f"autopilot refused the mission: {_MISSION_RESULT.get(msg.type, msg.type)} "
                                        f"after {len(sent)}/{n} items")
@@ -122,7 +143,7 @@ class MissionClient:
                     log.warning("autopilot requested item %d of a %d-item mission; ignored", seq, n)
                     continue
                 if seq in sent:
-                    duplicates += 1
+                    self.duplicates += 1
                 sent.add(seq)
                 self.items_requested = len(sent)
                 last = self._item_msg(items[seq])
@@ -133,12 +154,13 @@ class MissionClient:
         self.link.send(self.link.mav.mission_ack_encode(tsys, tcomp, mavlink.MAV_MISSION_OPERATION_CANCELLED, 0))
 
     async def download(self, restarts: int = 2, *, expected_count: int | None = None) -> list[MissionItem]:
-        """Read the autopilot's mission (MISSION_REQUEST_LIST, then each item).
+        """Read the autopilot's mission: MISSION_REQUEST_LIST, then items 0, 1, 2, … in order.
 
-        An autopilot may abandon a read-back transaction after its own timeout; when an item
-        stays unanswered the transaction is restarted (up to ``restarts`` times), asking only
-        for the items still missing.  With ``expected_count`` (a read-back after an upload) a
-        different count fails at once instead of requesting a hostile or stale number of items.
+        A lost reply is answered by asking for the same item again (``retries`` times); when it
+        stays unanswered the autopilot has abandoned the transaction, which restarts from seq 0
+        (up to ``restarts`` times), keeping the items that already arrived.  With
+        ``expected_count`` (a read-back after an upload) a different count fails at once
+        instead of requesting a hostile or stale number of items.
         """
         tsys, tcomp = self.link.target
         mav = self.link.mav
@@ -152,12 +174,11 @@ class MissionClient:
                 if expected_count is not None and n != expected_count:
                     raise UploadFailed(f"read-back: autopilot holds {n} items, {expected_count} were sent")
                 count = n
-                missing = [seq for seq in range(count) if seq not in got]
-                for seq in missing:
+                for seq in range(count):  # in sequence, also for items already held
                     item = await self._request_item(sub, seq)
                     if item is None:
                         break
-                    got[seq] = item
+                    got.setdefault(seq, item)
                 if len(got) == count:
                     self.link.send(mav.mission_ack_encode(tsys, tcomp, mavlink.MAV_MISSION_ACCEPTED, 0))
                     return [got[k] for k in range(count)]
@@ -165,7 +186,8 @@ class MissionClient:
 
     async def _request_count(self, sub) -> int:
         tsys, tcomp = self.link.target
-        for _ in range(self.retries + 1):
+        for attempt in range(self.retries + 1):
+            self.resends += attempt > 0
             self.link.send(self.link.mav.mission_request_list_encode(tsys, tcomp, 0))
             deadline = time.monotonic() + self.item_timeout_s
             while (left := deadline - time.monotonic()) > 0:
@@ -176,7 +198,8 @@ class MissionClient:
 
     async def _request_item(self, sub, seq: int) -> MissionItem | None:
         tsys, tcomp = self.link.target
-        for _ in range(self.retries + 1):
+        for attempt in range(self.retries + 1):
+            self.resends += attempt > 0
             self.link.send(self.link.mav.mission_request_int_encode(tsys, tcomp, seq, 0))
             deadline = time.monotonic() + self.item_timeout_s
             while (left := deadline - time.monotonic()) > 0:
@@ -197,44 +220,58 @@ class MissionClient:
         return False
 
     async def upload_and_verify(self, items: list[MissionItem], skip_home: bool = False) -> UploadReport:
-        """Upload, read back and compare; never raises for protocol failures (see the report)."""
+        """Upload, read back and compare by meaning; never raises for protocol failures (see the report).
+
+        ``skip_home`` leaves seq 0 out of the comparison; it is implied for an autopilot whose
+        seq 0 is its own home (ArduPilot).
+        """
         t0 = time.monotonic()
         accepted = False
+        self.resends = self.duplicates = 0
+        storage = self.storage
+        skip_home = skip_home or storage.skip_seq0
+        not_honoured = tuple(m for it in items[int(skip_home):] for m in storage.not_honoured(it))
+        for m in not_honoured:
+            log.warning("mission parameter will not take effect: %s", m)
+
+        def report(ok: bool, t1: float, t2: float, previous: str, error: str = "", **kw) -> UploadReport:
+            return UploadReport(ok, len(items), t1 - t0, t2 - t1, self.resends, self.duplicates, ok, previous, error,
+                                autopilot=storage.name, not_honoured=not_honoured, **kw)
+
         try:
-            resends, dups = await self.upload(items)
+            await self.upload(items)
             accepted = True
             t1 = time.monotonic()
             got = await self.download(expected_count=len(items))
-            mismatches = _compare(items, got, skip_home)
-            t2 = time.monotonic()
+            mismatches = _compare(storage, items, got, skip_home)
             if mismatches:
                 raise UploadFailed(f"read-back differs: {mismatches[0]}"
                                    + (f" (+{len(mismatches) - 1} more)" if len(mismatches) > 1 else ""))
-            return UploadReport(True, len(items), t1 - t0, t2 - t1, resends, dups, True, "replaced")
+            return report(True, t1, time.monotonic(), "replaced")
         except (UploadFailed, LinkError) as exc:
             if not accepted and self.items_requested == len(items):
-                confirmed = await self._confirm_after_lost_ack(items, skip_home, t0)
-                if confirmed is not None:
-                    return confirmed
+                t1 = time.monotonic()
+                if await self._confirm_after_lost_ack(storage, items, skip_home):
+                    return report(True, t1, time.monotonic(), "replaced", ack_lost=True)
             if accepted or self.on_failure == "clear":
                 previous = "cleared" if await self._try_clear() else "unknown"
             else:
                 previous = "kept"
             log.warning("mission upload failed: %s; previous mission %s", exc, previous)
-            return UploadReport(False, len(items), time.monotonic() - t0, 0.0, 0, 0, False, previous, str(exc))
+            now = time.monotonic()
+            return report(False, now, now, previous, str(exc))
 
-    async def _confirm_after_lost_ack(self, items: list[MissionItem], skip_home: bool,
-                                      t0: float) -> UploadReport | None:
-        """Every item went out but no ACK came back: the autopilot may hold the new mission."""
-        t1 = time.monotonic()
+    async def _confirm_after_lost_ack(self, storage: AutopilotStorage, items: list[MissionItem],
+                                      skip_home: bool) -> bool:
+        """Every item went out but no ACK came back: True when the autopilot holds the new mission."""
         try:
             got = await self.download(expected_count=len(items))
         except (UploadFailed, LinkError):
-            return None
-        if _compare(items, got, skip_home):
-            return None
+            return False
+        if _compare(storage, items, got, skip_home):
+            return False
         log.info("mission ACK was lost, but the read-back matches what was sent")
-        return UploadReport(True, len(items), t1 - t0, time.monotonic() - t1, 0, 0, True, "replaced", ack_lost=True)
+        return True
 
     async def _try_clear(self) -> bool:
         try:
@@ -267,14 +304,15 @@ def _to_item(msg) -> MissionItem:
                        msg.current, msg.autocontinue, getattr(msg, "mission_type", 0))
 
 
-def _compare(sent: list[MissionItem], got: list[MissionItem], skip_home: bool) -> list[str]:
+def _compare(storage: AutopilotStorage, sent: list[MissionItem], got: list[MissionItem],
+             skip_home: bool) -> list[str]:
     if len(sent) != len(got):
         return [f"autopilot holds {len(got)} items, {len(sent)} were sent"]
     out = []
     for a, b in zip(sent, got, strict=True):
         if skip_home and a.seq == 0:
             continue
-        diff = items_match(a, b)
+        diff = storage.difference(a, b)
         if diff:
             out.append(diff)
     return out

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from mission import exports
-from mission.mission_items import MAV_CMD_DO_WINCH, MAV_CMD_NAV_LOITER_TIME, MAV_CMD_NAV_WAYPOINT, items_match
+from mission.autopilot_storage import EXACT
+from mission.mission_items import MAV_CMD_DO_WINCH, MAV_CMD_NAV_LOITER_TIME, MAV_CMD_NAV_WAYPOINT
 from perception.config import Config
 from perception.errors import InputError
 from perception.geometry import enu_to_geodetic
@@ -65,7 +66,7 @@ def test_plan_file_items_are_the_uploaded_items(tmp_path, config):
     uploaded = exports.mission_items_for(plan, ORIGIN, config)
     back = [exports.item_from_file_row(k, e["frame"], e["command"], e["params"], e["autoContinue"])
             for k, e in enumerate(doc["mission"]["items"])]
-    assert [items_match(a, b) for a, b in zip(uploaded, back, strict=True)] == [""] * len(uploaded)
+    assert [EXACT.difference(a, b) for a, b in zip(uploaded, back, strict=True)] == [""] * len(uploaded)
 
 
 def test_land_action_ends_with_nav_land_at_the_zone(config):
@@ -90,7 +91,7 @@ def test_wpl_text_home_first_tab_separated_and_round_trips(tmp_path, config):
     uploaded = exports.mission_items_for(plan, ORIGIN, config, include_home=True)
     back = [exports.item_from_file_row(int(r[0]), int(r[2]), int(r[3]), [float(v) for v in r[4:11]], int(r[11]))
             for r in rows]
-    assert [items_match(a, b) for a, b in zip(uploaded, back, strict=True)] == [""] * len(uploaded)
+    assert [EXACT.difference(a, b) for a, b in zip(uploaded, back, strict=True)] == [""] * len(uploaded)
 
 
 def test_bad_inputs_are_refused(config):

@@ -67,11 +67,3 @@ def test_config_action_overrides_plan_and_bad_input():
     bad = MissionPlan((Waypoint(np.array([0.0, 0.0, 10.0]), 0.0),), "land")
     with pytest.raises(InputError, match="speed_m_s"):
         mi.plan_to_items(bad, ORIGIN)
-
-
-def test_items_match_float32_and_differences():
-    a = mi.MissionItem(3, 6, 16, 0.1, 0.0, 0.0, 0.0, 1, 2, 10.3)
-    b = mi.MissionItem(3, 6, 16, float(np.float32(0.1)), 0.0, 0.0, 0.0, 1, 2, float(np.float32(10.3)))
-    assert mi.items_match(a, b) == ""
-    c = mi.MissionItem(3, 6, 16, 0.1, 0.0, 0.0, 0.0, 1, 3, 10.3)
-    assert "y sent 2, read back 3" in mi.items_match(a, c)
