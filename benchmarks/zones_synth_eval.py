@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from mission.pipeline import run_survey
+from mission.sim.synth import SCENE_KINDS, SynthParams, synthesize
 from perception.config import Config
 from perception.groundtruth import read_terrain
 from perception.maps_io import load_maps_npz
-from mission.sim.synth import SCENE_KINDS, SynthParams, synthesize
 from planner.zone_metrics import zone_safety_metrics
 from planner.zones import rank_zones
 

@@ -142,7 +142,7 @@ class AutopilotStorage:
             ("z", sent.z, got.z, _same_alt(want.z, got.z, self.alt_tolerance_m)),
             ("autocontinue", sent.autocontinue, got.autocontinue, bool(want.autocontinue) == bool(got.autocontinue)),
         ]
-        for k, name in enumerate(("param1", "param2", "param3", "param4")):
+        for name in ("param1", "param2", "param3", "param4"):
             a, b = getattr(want, name), float(np.float32(getattr(got, name)))
             checks.append((name, getattr(sent, name), getattr(got, name), _same_float(a, b)))
         for name, a, b, ok in checks:

@@ -1,7 +1,7 @@
 """The companion daemon: MAVLink commands → survey state machine → capture → worker → upload.
 
 Ground-station protocol (DESIGN.md): ``COMMAND_LONG`` ``MAV_CMD_USER_1`` (31010) addressed to
-(our system, component 191) starts a survey: param1 survey seconds, param2 max frames (0 = no
+(our system or 0 = broadcast, component 191 or 0) starts a survey: param1 survey seconds, param2 max frames (0 = no
 limit), param7 = 0 plan only, 1 upload the mission, 2 upload, switch to AUTO and start it.
 ``MAV_CMD_USER_2`` (31011) cancels the running survey.  Answers: ``COMMAND_ACK`` ACCEPTED
 (``result_param2`` = survey id), then IN_PROGRESS with ``progress`` in %, then the final result
@@ -138,6 +138,7 @@ class SurveyDaemon:
         self._stop_capture = ""
         self.interrupted: list[InterruptedSurvey] = []
         self.refused: dict[str, int] = {}  # reason -> commands refused for it
+        self._commands = link.subscribe({"COMMAND_LONG"}, self._addressed, maxsize=64)
         self.require_signing = self.cfg.signing_key_file is not None
         if self.require_signing:
             key = load_signing_key(self.cfg.signing_key_file)  # ConfigError on an unsafe/malformed file
@@ -179,6 +180,7 @@ class SurveyDaemon:
                     tg.create_task(fe(self), name=f"front-end {getattr(fe, '__name__', fe)}")
         finally:
             self._tg = None
+            self._commands.close()
             remove()
             remove_events()
 
@@ -206,13 +208,22 @@ class SurveyDaemon:
     def _ack(self, sysid: int, compid: int, command: int, result: int, progress: int = 0, param2: int = 0) -> None:
         self.link.send(self.link.mav.command_ack_encode(command, result, progress, param2, sysid, compid))
 
+    def _addressed(self, m: Any) -> bool:
+        """Commands addressed to us, by MAVLink's routing rules: target 0 is broadcast.
+
+        A command for our system (or 0) and our component is always answered; a broadcast one
+        (component 0) only when it is ours (survey, cancel): other broadcast commands belong to
+        the autopilot, and a second ACK from us would confuse the ground station.
+        """
+        if m.target_system not in (0, self.link.system_id):
+            return False
+        return m.target_component == self.link.component_id or (
+            m.target_component == 0 and m.command in (MAV_CMD_SURVEY, MAV_CMD_SURVEY_CANCEL))
+
     async def _command_loop(self) -> None:
-        me = self.link.component_id
-
-        def addressed(m: Any) -> bool:
-            return m.target_system == self.link.system_id and m.target_component == me
-
-        async for msg in self.link.messages("COMMAND_LONG", predicate=addressed):
+        # Commands queue from construction on (the link already sends our heartbeat, so a
+        # ground station may command us before run() starts): none is left unanswered.
+        async for msg in self._commands:
             self._on_command(msg)
 
     def _refuse(self, src: int, comp: int, cmd: int, reason: str) -> None:

@@ -2,7 +2,10 @@
 
 Finds the companion by its HEARTBEAT (component 191), sends ``MAV_CMD_USER_1`` (resent with a
 rising ``confirmation`` until the first ``COMMAND_ACK``), then — with ``wait`` — follows the
-IN_PROGRESS ACKs and STATUSTEXT narration until the final ACK.
+IN_PROGRESS ACKs and STATUSTEXT narration until the final ACK.  Narration is reassembled by
+MAVLink 2 ``id`` and ``chunk_seq`` (:class:`StatusTextAssembler`); after the final ACK the chunks
+still in flight get ``reason_grace_s`` to arrive, so that the daemon's last word — the reason a
+survey failed — is the result's ``reason``.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from dataclasses import dataclass, field
 from mission.link import MavlinkLink
 from mission.mavlink_env import MAV_RESULT_CANCELLED
 from mission.mavlink_env import mavlink2 as mavlink
+from mission.statustext import StatusTextAssembler
 from perception.errors import LinkError
 
 __all__ = ["TriggerResult", "find_companion", "trigger_survey", "RESULT_NAMES"]
@@ -29,7 +33,11 @@ _FINAL = {mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_FAILED, MAV_RESULT_CAN
 
 @dataclass(frozen=True)
 class TriggerResult:
-    """``first`` the first ACK's MAV_RESULT; ``final`` the last one seen (None without ``wait``)."""
+    """``first`` the first ACK's MAV_RESULT; ``final`` the last one seen (None without ``wait``).
+
+    ``reason`` is the daemon's last narrated text of the survey, preferring the last one of
+    severity ERROR or worse (why it failed); '' when nothing was narrated.
+    """
 
     target: tuple[int, int]
     first: int
@@ -39,6 +47,7 @@ class TriggerResult:
     statustext: tuple[str, ...] = ()
     elapsed_s: float = 0.0
     log: tuple[str, ...] = field(default_factory=tuple)
+    reason: str = ""
 
     @property
     def ok(self) -> bool:
@@ -66,6 +75,7 @@ async def trigger_survey(
     retries: int = 5,
     timeout_s: float = 600.0,
     on_line: Callable[[str], None] | None = None,
+    reason_grace_s: float = 1.0,
 ) -> TriggerResult:
     """Send the survey command (``mode`` = param7) and follow it to the end when ``wait``."""
     t0 = time.monotonic()
@@ -79,25 +89,21 @@ async def trigger_survey(
         if on_line is not None:
             on_line(line)
 
-    partial: dict[int, list[str]] = {}
+    assembler = StatusTextAssembler()
+    errors: list[str] = []
 
-    def text_of(m) -> str | None:
-        """Whole STATUSTEXT, reassembling chunks that share an ``id`` (None until complete)."""
-        if not getattr(m, "id", 0):
-            return m.text
-        parts = partial.setdefault(m.id, [])
-        parts.append(m.text)
-        if len(m.text.encode()) < 50:
-            return "".join(partial.pop(m.id))
-        return None
+    def note(texts_done) -> None:
+        for st in texts_done:
+            texts.append(st.text)
+            if st.severity <= mavlink.MAV_SEVERITY_ERROR:
+                errors.append(st.text)
+            say(f"status: {st.text}")
 
     def narrated(m) -> bool:
         """True, once narrated, when ``m`` is (a chunk of) a STATUSTEXT."""
         if m.get_type() != "STATUSTEXT":
             return False
-        if (text := text_of(m)) is not None:
-            texts.append(text)
-            say(f"status: {text}")
+        note(assembler.feed(m, time.monotonic()))
         return True
 
     def from_companion(m) -> bool:
@@ -147,7 +153,14 @@ async def trigger_survey(
                     break
             if final is None:
                 raise LinkError(f"survey {survey_id}: no final result within {timeout_s:g} s")
+            grace_end = time.monotonic() + reason_grace_s
+            while assembler.pending and (left := grace_end - time.monotonic()) > 0:
+                m = await sub.get(left)
+                if m is not None:
+                    narrated(m)
+            note(assembler.expire(time.monotonic(), all_pending=True))
         elif not wait or first != mavlink.MAV_RESULT_ACCEPTED:
             final = None if first == mavlink.MAV_RESULT_ACCEPTED else first
+    reason = errors[-1] if errors else (texts[-1] if texts else "")
     return TriggerResult(tgt, first, final, survey_id, tuple(progress), tuple(texts), time.monotonic() - t0,
-                         tuple(lines))
+                         tuple(lines), reason)

@@ -36,6 +36,7 @@ from typing import Any
 from mission.mavlink_env import mavlink2 as mavlink
 from mission.mavlink_env import mavutil
 from mission.signing import configure_signing
+from mission.statustext import ascii_narration, split_chunks
 from mission.timesync import ClockMap
 from perception.errors import LinkError
 
@@ -163,6 +164,7 @@ class MavlinkLink:
         self.uri = uri
         self.component_id = component_id
         self.mav_type = mav_type
+        self._statustext_id = int(time.monotonic() * 1000) % 0xFFFF  # a restarted sender uses fresh ids
         self._system_id = system_id or 1
         self._adopt = adopt_system_id and system_id is None
         self.heartbeat_period_s = 1.0 / heartbeat_hz
@@ -317,12 +319,10 @@ class MavlinkLink:
         return self.autopilot.system_id, self.autopilot.component_id
 
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
-        """Narrate to the ground station (STATUSTEXT, split into 50-byte chunks)."""
-        data = text.encode("utf-8", "replace")
-        chunks = [data[i:i + 50] for i in range(0, len(data), 50)] or [b""]
-        if len(chunks) > 1 and len(chunks[-1]) == 50:
-            chunks.append(b"")  # a short last chunk ends a multi-chunk text
-        msg_id = (int(time.monotonic() * 1000) & 0xFFFF) or 1
+        """Narrate to the ground station: ASCII STATUSTEXT in 50-byte chunks joined by ``id``."""
+        chunks = split_chunks(ascii_narration(text))
+        self._statustext_id = (self._statustext_id % 0xFFFF) + 1
+        msg_id = self._statustext_id
         for k, chunk in enumerate(chunks):
             self.send(self.mav.statustext_encode(severity, chunk, msg_id if len(chunks) > 1 else 0, k))
 

@@ -127,16 +127,16 @@ def plan_to_items(
         hold = _whole_seconds(wp.hold_s)
         if i == last:
             # The hover point: loiter there (param4 = 0: ArduPilot rejects NaN x-track).
-            add(command=MAV_CMD_NAV_LOITER_TIME, param1=max(hold, _whole_seconds(settle_s)), param2=0.0, param3=0.0, param4=0.0,
-                **common)
+            add(command=MAV_CMD_NAV_LOITER_TIME, param1=max(hold, _whole_seconds(settle_s)), param2=0.0, param3=0.0,
+                param4=0.0, **common)
         else:
             add(command=MAV_CMD_NAV_WAYPOINT, param1=hold, param2=0.0, param3=0.0, param4=0.0, **common)
     hover = dict(frame=MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, x=int(lat_e7[-1]), y=int(lon_e7[-1]))
     if action == "winch":
         add(frame=MAV_FRAME_MISSION, command=MAV_CMD_DO_WINCH, param1=1.0, param2=WINCH_RELATIVE_LENGTH_CONTROL,
             param3=float(winch_length_m), param4=float(winch_rate_m_s))
-        add(command=MAV_CMD_NAV_LOITER_TIME, param1=_whole_seconds(winch_length_m / winch_rate_m_s + settle_s), param4=0.0,
-            z=float(alt_rel[-1]), **hover)
+        add(command=MAV_CMD_NAV_LOITER_TIME, param1=_whole_seconds(winch_length_m / winch_rate_m_s + settle_s),
+            param4=0.0, z=float(alt_rel[-1]), **hover)
     else:
         zone_xy = pos[-1, :2] if plan.zone is None else np.asarray(plan.zone.xyz, dtype=np.float64)[:2]
         g = enu_to_geodetic(np.array([zone_xy[0], zone_xy[1], 0.0]), (lat0, lon0, alt0))

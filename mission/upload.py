@@ -26,9 +26,9 @@ import logging
 import time
 from dataclasses import dataclass, field
 
+from mission.autopilot_storage import AutopilotStorage, storage_for
 from mission.link import MavlinkLink
 from mission.mavlink_env import mavlink2 as mavlink
-from mission.autopilot_storage import AutopilotStorage, storage_for
 from mission.mission_items import MissionItem
 from perception.errors import LinkError, UploadFailed
 

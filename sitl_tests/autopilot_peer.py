@@ -5,7 +5,8 @@ Companion link on ``udpin:127.0.0.1:companion_port`` and a ground-station link o
 GCS to the companion, everything from the companion to the GCS).  It streams
 LOCAL_POSITION_NED + ATTITUDE (+ GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN, HOME_POSITION), denies
 ODOMETRY stream requests, answers TIMESYNC, and serves the mission protocol with
-MISSION_REQUEST (not _INT) and item 0 = home.  ``silent`` stops all output (link loss);
+MISSION_REQUEST (not _INT) and item 0 = home, storing items as ArduPilot does (the simulator's
+:func:`stored_as_ardupilot`, checked against a real ArduCopter's round trip).  ``silent`` stops all output (link loss);
 ``odometry_off`` stops only LOCAL_POSITION_NED + ATTITUDE; :meth:`reboot` restarts the boot
 clock (``time_boot_ms`` from 0, the position track from the origin).
 """
@@ -19,6 +20,9 @@ import time
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
+
+from mission.sim.mission import SimItem  # noqa: E402
+from mission.sim.mission_server import item_from_message, stored_as_ardupilot  # noqa: E402
 
 __all__ = ["AutopilotPeer"]
 
@@ -43,7 +47,7 @@ class AutopilotPeer:
         self.companion_heartbeats: list[float] = []
         self.intervals: dict[int, float] = {}
         self.denied: list[int] = []
-        self.mission: list = []
+        self.mission: list[SimItem] = []
         self.mission_uploads = 0
         self.mode_auto = False
         self.started = False
@@ -178,10 +182,10 @@ class AutopilotPeer:
             if msg.seq == len(self._rx_items):
                 self._rx_items[msg.seq] = msg
                 if len(self._rx_items) == self._rx_count:
-                    items = [self._rx_items[k] for k in range(self._rx_count)]
                     lat, lon, alt = ORIGIN  # ArduPilot: item 0 is home, overwritten with its own
-                    items[0].x, items[0].y, items[0].z = int(lat * 1e7), int(lon * 1e7), alt
-                    self.mission = items
+                    home = SimItem(0, 0, 16, x=int(lat * 1e7), y=int(lon * 1e7), z=alt)
+                    self.mission = [home] + [stored_as_ardupilot(item_from_message(self._rx_items[k]))
+                                             for k in range(1, self._rx_count)]
                     self.mission_uploads += 1
                     self._rx_count = 0
                     self.comp.mav.mission_ack_send(src, sc, 0, 0)

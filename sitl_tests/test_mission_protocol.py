@@ -76,7 +76,11 @@ async def test_upload_50_items_to_mavsdk_and_read_back(mavsdk_autopilot):
         task.cancel()
 
 
+MISSION_MSG_IDS = (39, 40, 44, 47, 51, 73)
+
+
 async def test_upload_to_mavsdk_with_loss_and_duplication(mavsdk_autopilot):
+    """MAVSDK serves the read-back strictly in sequence: lost replies are re-requested in order."""
     port, _, _ = mavsdk_autopilot
     with LossyUdpProxy(port, drop=0.05, dup=0.1, seed=3) as proxy:
         async with MavlinkLink(f"udpout:127.0.0.1:{proxy.port}", stream_rate_hz=None) as link:
@@ -84,7 +88,13 @@ async def test_upload_to_mavsdk_with_loss_and_duplication(mavsdk_autopilot):
             items = fifty_items()[:20]
             report = await MissionClient(link, item_timeout_s=1.0, retries=5).upload_and_verify(items)
             assert report.ok and report.verified, report.error
-            assert proxy.dropped > 0 and proxy.duplicated > 0
+            lost = [m for _, m, _ in proxy.lost if m in MISSION_MSG_IDS]
+            assert lost, "the seeded rule drops mission packets on this run's messages"
+            # every read-back request or reply the rule dropped was asked for again
+            readback_lost = len(proxy.lost_messages("up", 51)) + len(proxy.lost_messages("down", 73))
+            assert report.resends >= 1 or readback_lost == 0
+            print(f"\nMAVSDK lossy: {len(lost)} mission packets lost, {readback_lost} in the read-back; "
+                  f"resends {report.resends}, duplicates {report.duplicates}")
 
 
 async def test_mavsdk_telemetry_server_feeds_odometry(mavsdk_autopilot):
@@ -120,7 +130,11 @@ async def test_upload_with_dropped_and_duplicated_packets(drop, dup):
             report = await MissionClient(link, item_timeout_s=0.3, retries=10).upload_and_verify(items, skip_home=True)
             assert report.ok and report.verified, report.error
             assert len(peer.mission) == len(items) and peer.mission_uploads == 1
-            assert report.duplicates > 0 or report.resends > 0
+            # Each item copy the rule dropped on its way up had to be sent again, either after our
+            # timeout (a resend) or because the autopilot asked again (a duplicate request).
+            lost_items = proxy.lost_messages("up", 73)
+            assert lost_items, "the seeded rule drops some of these 51 items"
+            assert report.resends + report.duplicates >= len(lost_items)
             print(f"\nlossy ({drop:.0%} drop, {dup:.0%} dup): {len(items)} items in {time.monotonic() - t0:.2f} s; "
                   f"resends {report.resends}, duplicate requests {report.duplicates}; proxy dropped {proxy.dropped}")
 

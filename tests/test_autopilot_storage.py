@@ -33,7 +33,7 @@ def _rows():
 def test_every_recorded_row_is_what_the_ardupilot_table_predicts():
     rows = _rows()
     assert len(rows) == 11
-    for seq, note, sent, back in rows[1:]:  # seq 0 is ArduPilot's own home
+    for _, note, sent, back in rows[1:]:  # seq 0 is ArduPilot's own home
         assert ARDUPILOT.difference(sent, back) == "", note
         want = ARDUPILOT.stored(sent)
         assert want.frame == back.frame, note

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from mission.pipeline import run_survey
-from perception.errors import InputError, NoSafeZone
 from mission.sim.synth.generate import SynthParams, synthesize
+from perception.errors import InputError, NoSafeZone
 
 
 @pytest.fixture(scope="module")

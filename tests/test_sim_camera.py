@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from mission.sim.camera import FrameWriter, load_scene_view
+from mission.sim.synth.generate import SynthParams, synthesize
 from perception.bundle import read_bundle
 from perception.errors import InputError
 from perception.groundtruth import read_poses_csv
-from mission.sim.synth.generate import SynthParams, synthesize
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from mission.sim.mission import (
@@ -17,7 +20,7 @@ from mission.sim.mission import (
     SimItem,
     validate_item,
 )
-from mission.sim.mission_server import MissionServer, home_item
+from mission.sim.mission_server import MissionServer, home_item, stored_as_ardupilot
 
 REL = 6
 PEER = (1, 191)
@@ -54,8 +57,57 @@ def test_upload_requests_each_item_then_acks_and_replaces_home():
         out = s.on_item(PEER, it, 0, 0.1 * k)
         kinds.append(out[0][0])
     assert kinds == ["MISSION_REQUEST", "MISSION_REQUEST", "MISSION_ACK"] and out[0][1]["type"] == 0
-    assert len(stored) == 1 and stored[0][0] == home_item(47.0, 8.0, 400.0) and stored[0][1:] == its[1:]
+    assert len(stored) == 1 and stored[0][0] == home_item(47.0, 8.0, 400.0)
+    assert stored[0][1:] == [stored_as_ardupilot(it) for it in its[1:]] and stored[0][1].frame == 3  # as ArduPilot
     assert s.on_request(PEER, 0, 0, True)[0][1]["item"].x == 470000000
+
+
+def _recorded_rows():
+    path = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sitl" / "mission_roundtrip.json"
+    if not path.exists():
+        pytest.skip(f"{path} not present")
+    keys = ("frame", "command", "param1", "param2", "param3", "param4", "x", "y", "z", "autocontinue")
+
+    def item(seq, d):
+        return SimItem(seq, *[math.nan if d[k] is None else d[k] for k in keys])
+    return [(r["note"], item(r["seq"], r["sent"]), item(r["seq"], r["read_back"]))
+            for r in json.loads(path.read_text())["items"][1:]]
+
+
+def test_the_sim_stores_every_recorded_row_as_a_real_arducopter_did():
+    for note, sent, back in _recorded_rows():
+        got = stored_as_ardupilot(sent)
+        assert (got.frame, got.command, got.x, got.y, got.autocontinue) == (
+            back.frame, back.command, back.x, back.y, back.autocontinue), note
+        for k in ("param1", "param2", "param3", "param4", "z"):
+            assert float(np.float32(getattr(got, k))) == pytest.approx(getattr(back, k), abs=1e-6), (note, k)
+
+
+def _stored_mission(s: MissionServer, n: int) -> None:
+    s.on_count(PEER, n, 0, 0.0)
+    for it in items(n):
+        s.on_item(PEER, it, 0, 0.0)
+
+
+def test_strict_readback_serves_only_in_sequence():
+    s, _ = server(strict_readback=True)
+    _stored_mission(s, 4)
+    s.on_request_list(PEER, 0)
+    assert s.on_request(PEER, 0, 0, True)[0][0] == "MISSION_ITEM_INT"
+    assert s.on_request(PEER, 0, 0, True)[0][0] == "MISSION_ITEM_INT"  # the item just sent, again
+    assert s.on_request(PEER, 1, 0, True)[0][0] == "MISSION_ITEM_INT"
+    out = s.on_request(PEER, 3, 0, True)  # skips 2: refused, and the transfer is over
+    assert out[0][0] == "MISSION_ACK" and out[0][1]["type"] == 13 and s.readback_refused == 1
+    assert s.on_request(PEER, 2, 0, True)[0][0] == "MISSION_ACK"
+    s.on_request_list(PEER, 0)  # a new transaction from 0 works again
+    assert [s.on_request(PEER, k, 0, True)[0][0] for k in range(4)] == ["MISSION_ITEM_INT"] * 4
+
+
+def test_arducopter_answers_requests_in_any_order():
+    s, _ = server()
+    _stored_mission(s, 4)
+    s.on_request_list(PEER, 0)
+    assert [s.on_request(PEER, k, 0, True)[0][0] for k in (3, 1, 2)] == ["MISSION_ITEM_INT"] * 3
 
 
 def test_duplicates_timeouts_and_rejection_keep_the_old_mission():

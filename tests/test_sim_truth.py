@@ -10,13 +10,13 @@ import pytest
 from mission.capture import DirectorySource
 from mission.sim.camera import FrameWriter, load_scene_view
 from mission.sim.config import SimConfig
+from mission.sim.synth.generate import SynthParams, synthesize
 from mission.sim.truth import default_truth_dir, pixel_digest, read_truth_index
 from mission.sim_truth import attach_sim_truth, oracle_pipeline
 from perception import atomic
 from perception.bundle import BundleWriter, SurveyMeta, read_bundle
 from perception.errors import InputError
 from perception.groundtruth import read_depth, read_label, read_poses_csv
-from mission.sim.synth.generate import SynthParams, synthesize
 from perception.types import CameraModel
 
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from mission.cli import main
-from perception.groundtruth import read_poses_csv
 from mission.sim.synth.generate import SynthParams, synthesize
+from perception.groundtruth import read_poses_csv
 from tests.conftest import SHARED_DATA
 
 VECTORS = SHARED_DATA / "vggt_vectors"

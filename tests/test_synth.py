@@ -8,10 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from perception.bundle import read_bundle
-from perception.errors import InputError
-from perception.geometry import pose_inverse
-from perception.groundtruth import read_depth, read_label, read_poses_csv, read_scene, read_terrain
 from mission.sim.synth import (
     T_BODY_CAMERA,
     SynthParams,
@@ -21,6 +17,10 @@ from mission.sim.synth import (
     traversability_truth,
 )
 from mission.sim.synth.generate import camera_for, plan_scene
+from perception.bundle import read_bundle
+from perception.errors import InputError
+from perception.geometry import pose_inverse
+from perception.groundtruth import read_depth, read_label, read_poses_csv, read_scene, read_terrain
 
 SMALL = dict(width=160, height=120, frames=5, altitude=15.0, path_m=12.0)
 

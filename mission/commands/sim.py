@@ -37,6 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--airborne", action="store_true", help="start armed in GUIDED, hovering at the survey altitude")
     p.add_argument("--deny-odometry", action="store_true", help="deny ODOMETRY stream requests, as ArduPilot does")
     p.add_argument("--request-int", action="store_true", help="ask for mission items with MISSION_REQUEST_INT")
+    p.add_argument("--strict-readback", action="store_true",
+                   help="serve mission read-backs only in sequence, as PX4 and MAVSDK do")
     p.add_argument("--ekf-delay", type=float, default=0.0, help="seconds before position is available (SITL: ~40)")
     p.add_argument("--pos-noise", type=float, default=0.0, help="telemetry position noise std (m)")
     p.add_argument("--att-noise", type=float, default=0.0, help="telemetry attitude noise std (deg)")
@@ -60,6 +62,7 @@ def build(args: argparse.Namespace):
         connect=args.connect, gcs=args.gcs, scene=Path(scene) if scene else None, frames_dir=args.frames_dir,
         origin=args.origin, speedup=args.speedup, loss=args.loss, dup=args.dup, seed=args.seed,
         start_airborne=args.airborne, deny_odometry=args.deny_odometry, mission_request_int=args.request_int,
+        strict_readback=args.strict_readback,
         ekf_ready_after_s=args.ekf_delay, pos_noise_m=args.pos_noise, att_noise_deg=args.att_noise,
         camera_hz=args.camera_hz, poses_csv=args.poses_out, survey_on_trigger=not args.no_survey_on_trigger,
     )

@@ -44,5 +44,5 @@ def run(args: argparse.Namespace) -> int:
         raise LinkError(f"survey refused: {RESULT_NAMES.get(res.first, res.first)}")
     if res.final not in (None, mavlink.MAV_RESULT_ACCEPTED):
         raise UploadFailed(f"survey {res.survey_id} ended {RESULT_NAMES.get(res.final, res.final)}"
-                           + (f": {res.statustext[-1]}" if res.statustext else ""))
+                           + (f": {res.reason}" if res.reason else ""))
     return 0

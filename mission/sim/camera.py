@@ -19,14 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
+from mission.sim.synth.generate import SynthParams, camera_for
+from mission.sim.synth.render import RenderOptions, render_view
+from mission.sim.synth.scene import SCENE_KINDS, SynthScene, make_scene
 from mission.sim.truth import TruthWriter, encode_frame
 from perception import atomic
 from perception.bundle import read_camera
 from perception.errors import InputError
 from perception.groundtruth import read_poses_csv, read_scene, write_poses_csv
-from mission.sim.synth.generate import SynthParams, camera_for
-from mission.sim.synth.render import RenderOptions, render_view
-from mission.sim.synth.scene import SCENE_KINDS, SynthScene, make_scene
 from perception.types import CameraModel
 
 __all__ = ["SceneView", "load_scene_view", "FrameWriter"]

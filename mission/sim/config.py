@@ -50,6 +50,7 @@ class SimConfig:
     # telemetry
     deny_odometry: bool = False  # ArduPilot denies SET_MESSAGE_INTERVAL for ODOMETRY (result DENIED)
     mission_request_int: bool = False  # ArduPilot answers MISSION_COUNT with MISSION_REQUEST
+    strict_readback: bool = False  # PX4/MAVSDK: read-back items served only in sequence
     ekf_ready_after_s: float = 0.0  # ArduPilot SITL: ~40 s before LOCAL_POSITION_NED starts
     pos_noise_m: float = 0.0
     vel_noise_m_s: float = 0.0

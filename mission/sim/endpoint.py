@@ -4,7 +4,8 @@ Reading never blocks the event loop: the link's socket is watched with ``loop.ad
 and TCP), or polled every few milliseconds for other pymavlink transports (serial). Received
 messages come out of :meth:`Endpoint.messages`, an async iterator. ``loss`` drops and ``dup``
 duplicates each packet with that probability, in both directions — the faults a radio link or a
-congested UDP path produces.
+congested UDP path produces — decided per packet by :class:`PacketFate`, so that the same packets
+are lost in every run whatever the timing.
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ from typing import Any
 
 os.environ["MAVLINK20"] = "1"
 
-import numpy as np  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
+from mission.sim.packet_fate import PacketFate  # noqa: E402
 from perception.errors import LinkError  # noqa: E402
 
 __all__ = ["Endpoint"]
@@ -42,7 +43,7 @@ class Endpoint:
         self.component_id = component_id
         self.loss = float(loss)
         self.dup = float(dup)
-        self._rng = np.random.default_rng(seed)
+        self._fate = PacketFate(self.loss, self.dup, seed)
         self._conn: Any = None
         self._queue: asyncio.Queue[Any] = asyncio.Queue(maxsize=10000)
         self._poll_task: asyncio.Task[None] | None = None
@@ -89,9 +90,6 @@ class Endpoint:
             self._conn.close()
             self._conn = None
 
-    def _chance(self, p: float) -> bool:
-        return p > 0.0 and float(self._rng.random()) < p
-
     def _drain(self) -> None:
         """Parse everything readable now into the queue (applying receive-side faults)."""
         while self._conn is not None:
@@ -104,10 +102,10 @@ class Endpoint:
                 return
             if msg.get_type() == "BAD_DATA":
                 continue
-            if self._chance(self.loss):
+            copies = self._fate.copies("rx", msg.get_msgbuf())
+            if copies == 0:
                 self.stats["dropped_rx"] += 1
                 continue
-            copies = 2 if self._chance(self.dup) else 1
             self.stats["dup_rx"] += copies - 1
             for _ in range(copies):
                 self.stats["received"] += 1
@@ -128,10 +126,10 @@ class Endpoint:
         """Send an already-packed frame (routing keeps the originator's ids); subject to faults."""
         if self._conn is None:
             return
-        if self._chance(self.loss):
+        copies = self._fate.copies("tx", buf)
+        if copies == 0:
             self.stats["dropped_tx"] += 1
             return
-        copies = 2 if self._chance(self.dup) else 1
         self.stats["dup_tx"] += copies - 1
         for _ in range(copies):
             try:

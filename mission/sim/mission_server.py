@@ -8,6 +8,14 @@ reads the parameter, unsupported command or frame) ends the upload with that err
 mission changes only when the whole upload succeeded. Seq 0 is home: whatever is uploaded
 there, the stored and read-back item 0 is the vehicle's home (MAV_FRAME_GLOBAL, AMSL).
 
+Storage: each item is kept as ArduPilot's ``AP_Mission`` packs it (:func:`stored_as_ardupilot`,
+checked against the round trip recorded from a real ArduCopter SITL): frames folded to their
+non-INT form, altitude truncated to whole centimetres, integer parameters truncated, parameters
+Copter does not store read back as it reports them.  Read-back: ArduPilot answers any in-range
+request; ``strict_readback`` (PX4 and MAVSDK) serves items only in sequence after
+MISSION_REQUEST_LIST (0, 1, 2, …; the item just sent may be asked again) and abandons the
+transfer on a request out of order.
+
 The server is transport-free: handlers return the replies to send, as ``(kind, fields)`` pairs
 that the vehicle encodes, so the protocol logic is unit-testable.
 """
@@ -19,9 +27,21 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from mission.sim.mission import NAV_WAYPOINT, SimItem, validate_item
+import numpy as np
 
-__all__ = ["MissionServer", "Reply", "item_from_message", "home_item"]
+from mission.sim.mission import (
+    DO_CHANGE_SPEED,
+    DO_WINCH,
+    NAV_LAND,
+    NAV_LOITER_TIME,
+    NAV_WAYPOINT,
+    SimItem,
+    validate_item,
+)
+
+NAV_LOITER_UNLIM = 17
+
+__all__ = ["MissionServer", "Reply", "item_from_message", "home_item", "stored_as_ardupilot"]
 
 MAV_MISSION_ACCEPTED, MAV_MISSION_ERROR, MAV_MISSION_INVALID_SEQUENCE = 0, 1, 13
 MAV_MISSION_DENIED, MAV_MISSION_OPERATION_CANCELLED, MAV_MISSION_UNSUPPORTED = 14, 15, 3
@@ -56,10 +76,13 @@ class MissionServer:
     request_int: bool = False
     item_timeout_s: float = 1.0
     upload_timeout_s: float = 8.0
+    strict_readback: bool = False
     items: list[SimItem] = field(default_factory=list)
     upload: _Upload | None = None
     uploads_accepted: int = 0
     uploads_failed: int = 0
+    readback_refused: int = 0
+    _readback_next: dict[tuple[int, int], int] = field(default_factory=dict)
 
     # ---------------------------------------------------------------- upload
     def on_count(self, peer: tuple[int, int], count: int, mission_type: int, now_s: float) -> list[Reply]:
@@ -118,6 +141,7 @@ class MissionServer:
     # ---------------------------------------------------------------- read-back and housekeeping
     def on_request_list(self, peer: tuple[int, int], mission_type: int) -> list[Reply]:
         count = max(len(self.items), 1) if mission_type == 0 else 0  # home is always there on ArduPilot
+        self._readback_next[peer] = 0
         return [("MISSION_COUNT", {"target": peer, "count": count, "mission_type": mission_type})]
 
     def on_request(self, peer: tuple[int, int], seq: int, mission_type: int, as_int: bool) -> list[Reply]:
@@ -126,6 +150,13 @@ class MissionServer:
         stored = self.items if self.items else [self.home_item()]
         if not 0 <= seq < len(stored):
             return [self._ack(peer, MAV_MISSION_INVALID_SEQUENCE)]
+        if self.strict_readback:
+            nxt = self._readback_next.get(peer)
+            if nxt is None or seq not in (nxt, nxt - 1):  # PX4/MAVSDK: "sequence incorrect", transfer over
+                self._readback_next.pop(peer, None)
+                self.readback_refused += 1
+                return [self._ack(peer, MAV_MISSION_INVALID_SEQUENCE)]
+            self._readback_next[peer] = max(nxt, seq + 1)
         item = self.home_item() if seq == 0 else stored[seq]
         return [("MISSION_ITEM_INT" if as_int else "MISSION_ITEM", {"target": peer, "item": item})]
 
@@ -138,7 +169,7 @@ class MissionServer:
 
     # ---------------------------------------------------------------- helpers
     def _store(self, items: list[SimItem]) -> None:
-        self.items = [self.home_item()] + list(items[1:]) if items else []
+        self.items = [self.home_item()] + [stored_as_ardupilot(it) for it in items[1:]] if items else []
         self.on_new_mission(self.items)
 
     def _request(self, peer: tuple[int, int], seq: int) -> Reply:
@@ -148,6 +179,48 @@ class MissionServer:
     @staticmethod
     def _ack(peer: tuple[int, int], result: int, mission_type: int = 0) -> Reply:
         return ("MISSION_ACK", {"target": peer, "type": result, "mission_type": mission_type})
+
+
+_NO_POSITION = (DO_CHANGE_SPEED, DO_WINCH, 20)  # DO commands and RTL: no location stored
+_FRAME_STORED = {5: 0, 6: 3, 11: 10}  # *_INT frames are kept as their float twins
+
+
+def _u16(v: float) -> int:
+    return int(min(max(math.trunc(v), 0), 65535)) if math.isfinite(v) else 0
+
+
+def _i8(v: float) -> int:
+    return int(min(max(math.trunc(v), -128), 127)) if math.isfinite(v) else 0
+
+
+def stored_as_ardupilot(item: SimItem) -> SimItem:
+    """``item`` as ArduCopter's AP_Mission stores and reports it (15-byte command, int32 cm altitude).
+
+    NAV_WAYPOINT keeps only its hold time (uint16 s); LOITER_TIME its time, direction (±1) and
+    x-track flag; LOITER_UNLIM its radius (uint16 m, sign = direction); LAND its abort altitude and
+    reads param4 back as 1; DO_CHANGE_SPEED speed type, speed (float) and throttle (int8 %);
+    DO_WINCH number and action (uint8), length and rate (float).
+    """
+    alt_cm = int(np.float32(item.z) * np.float32(100.0)) if math.isfinite(item.z) else 0
+    frame = 0 if item.command in _NO_POSITION else _FRAME_STORED.get(item.frame, item.frame)
+    p1, p2, p3, p4 = item.param1, item.param2, item.param3, item.param4
+    cmd = item.command
+    if cmd == NAV_WAYPOINT:
+        params = (_u16(p1), 0, 0, 0)
+    elif cmd == NAV_LOITER_TIME:
+        params = (_u16(p1), 0, -1 if p3 < 0 else 1, 1 if p4 > 0 else 0)
+    elif cmd == NAV_LOITER_UNLIM:
+        params = (0, 0, _u16(abs(p3)) * (-1 if p3 < 0 else 1), 0)
+    elif cmd == NAV_LAND:
+        params = (_u16(p1), 0, 0, 1)
+    elif cmd == DO_CHANGE_SPEED:
+        params = (_u16(p1) & 0xFF, float(np.float32(p2)), _i8(p3), 0)
+    elif cmd == DO_WINCH:
+        params = (_u16(p1) & 0xFF, _u16(p2) & 0xFF, float(np.float32(p3)), float(np.float32(p4)))
+    else:
+        params = tuple(float(np.float32(v)) for v in (p1, p2, p3, p4))
+    return SimItem(item.seq, frame, cmd, *(float(v) for v in params), int(item.x), int(item.y), alt_cm / 100.0,
+                   item.autocontinue)
 
 
 def item_from_message(msg: Any) -> SimItem:

@@ -114,7 +114,8 @@ class SimVehicle:
         self._touchdown_s: float | None = None
         self._landing = False
         self.mission = MissionServer(self._home_item, self._on_new_mission, cfg.mission_request_int,
-                                     cfg.mission_item_timeout_s, cfg.mission_upload_timeout_s)
+                                     cfg.mission_item_timeout_s, cfg.mission_upload_timeout_s,
+                                     strict_readback=cfg.strict_readback)
         self.frames: FrameWriter | None = None
         if cfg.frames_dir is not None and view is not None:
             self.frames = FrameWriter(cfg.frames_dir, cfg.image_format, cfg.poses_csv, cfg.truth_dir, view.camera)
@@ -292,12 +293,14 @@ class SimVehicle:
         if msg.get_srcSystem() == sysid and msg.get_srcComponent() == compid:
             return  # our own packet echoed back
         local = tsys is None or tsys == 0 or (tsys == sysid and tcomp in (None, 0, compid))
-        forward = tsys is None or tsys == 0 or tsys != sysid or tcomp not in (0, compid)
+        # Only what is addressed to the autopilot itself stays here: a broadcast (system 0, or
+        # component 0 of our system) also reaches the companion's components, as ArduPilot routes it.
+        forward = tsys is None or tsys == 0 or tsys != sysid or tcomp != compid
         other = self.gcs if ep is self.companion else self.companion
         if forward and other is not None:
             other.write_raw(msg.get_msgbuf())
             if (ep is self.gcs and msg.get_type() == "COMMAND_LONG" and msg.command == MAV_CMD_USER_1
-                    and tcomp == self.cfg.companion_component_id and self.cfg.survey_on_trigger):
+                    and tcomp in (0, self.cfg.companion_component_id) and self.cfg.survey_on_trigger):
                 self.start_survey(float(msg.param1) if msg.param1 > 0 else 30.0)
         if local:
             self._handle(ep, msg)

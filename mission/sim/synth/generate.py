@@ -22,11 +22,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from perception import atomic
-from perception.bundle import BundleWriter, SurveyMeta
-from perception.errors import InputError
-from perception.geometry import enu_to_geodetic
-from perception.groundtruth import read_scene, write_poses_csv
 from mission.sim.synth.flight import T_BODY_CAMERA, FlightPattern, FlightSpec, SurveyFlight, fly_survey, noisy_odometry
 from mission.sim.synth.render import Renderer, RenderOptions
 from mission.sim.synth.scene import SCENE_KINDS, SynthScene, make_scene
@@ -36,6 +31,11 @@ from mission.sim.synth.truth import (
     traversability_truth,
     write_npz_deterministic,
 )
+from perception import atomic
+from perception.bundle import BundleWriter, SurveyMeta
+from perception.errors import InputError
+from perception.geometry import enu_to_geodetic
+from perception.groundtruth import read_scene, write_poses_csv
 from perception.types import CameraModel
 
 __all__ = [

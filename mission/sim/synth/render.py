@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from perception.errors import InputError
 from mission.sim.synth.scene import SynthScene
+from perception.errors import InputError
 from perception.types import CameraModel
 
 __all__ = ["Renderer", "RenderOptions", "render_view"]

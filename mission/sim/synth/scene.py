@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from perception.errors import InputError
 from mission.sim.synth.noise import blob_mask, fbm, smoothstep, speckle, value_noise
+from perception.errors import InputError
 
 __all__ = ["SynthScene", "SceneKind", "SCENE_KINDS", "make_scene", "HAZARD_RADIUS_M"]
 

@@ -18,9 +18,9 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from mission.sim.synth.scene import SynthScene
 from perception import atomic
 from perception.errors import InputError
-from mission.sim.synth.scene import SynthScene
 
 __all__ = [
     "TraversabilityCriteria",
