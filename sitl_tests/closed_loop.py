@@ -125,6 +125,7 @@ async def trigger_and_follow(gcs_link: MavlinkLink, daemon: SurveyDaemon, survey
 
 
 async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed: int = 0, speedup: float = 4.0,
+                          strict_readback: bool = False,
                           survey_s: float = 8.0, max_frames: int = 0, flight_timeout_s: float = 40.0,
                           log: Callable[[str], None] = print) -> LoopResult:
     """One closed loop on the sim (see the module docstring); returns when the mission is flown or timed out."""
@@ -139,7 +140,7 @@ async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed:
     sim_cfg = SimConfig(connect=f"udpin:127.0.0.1:{free_udp_port()}", gcs=f"udpin:127.0.0.1:{free_udp_port()}",
                         frames_dir=frames, truth_dir=truth, speedup=speedup, start_airborne=True, camera_hz=2.0,
                         deny_odometry=True, loss=loss, seed=seed, timesync_period_s=0.0,
-                        survey_area_enu_m=area)
+                        survey_area_enu_m=area, strict_readback=strict_readback)
     cfg = loop_config(tmp_path)
     pipeline = oracle_pipeline(truth, scene)
     with SimThread(sim_cfg, view) as sim:

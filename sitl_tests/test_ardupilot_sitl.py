@@ -8,7 +8,9 @@ triggered the survey (ArduPilot routes the command to the companion), flies a la
 scene's entrance while our renderer writes camera frames of the synthetic scene at the pose
 ArduPilot reports into the daemon's ``dir:`` folder.  The daemon captures, runs perception from
 the captured frames' truth, plans, uploads and starts the mission; ArduPilot flies it in AUTO.
-Skipped, with the reason, without the variable.  Nothing is downloaded.
+Without the variable that case is skipped, with the reason; the same test always runs against
+``sitl_tests/fake_arducopter.py`` (our simulator behind SITL's ports, storing missions as
+ArduCopter does), which proves the harness, never ArduPilot compatibility.  Nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -44,15 +46,19 @@ from sitl_tests.closed_loop import LoopResult, check_outcome, loop_config, make_
 from sitl_tests.conftest import wait_until
 
 BINARY, WHY = sitl_binary()
-pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(420),
-              pytest.mark.skipif(BINARY is None, reason=WHY)]
+FAKE = Path(__file__).resolve().parent / "fake_arducopter.py"
+pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(420)]
 
 ALT_M = 20.0
 SPEED_M_S = 4.0  # the planner refuses to start from above its 6 m/s horizontal limit
 
 
-async def test_closed_loop_against_ardupilot_sitl(tmp_path):
-    params = Path(os.environ[PARAMS_ENV]) if os.environ.get(PARAMS_ENV) else None
+@pytest.mark.parametrize("which", ["ardupilot", "fake"])
+async def test_closed_loop_against_ardupilot_sitl(tmp_path, which):
+    if which == "ardupilot" and BINARY is None:
+        pytest.skip(WHY)
+    binary = BINARY if which == "ardupilot" else FAKE
+    params = Path(os.environ[PARAMS_ENV]) if os.environ.get(PARAMS_ENV) and which == "ardupilot" else None
     t0 = time.monotonic()
     scene = make_scene(tmp_path, "culvert")
     res = LoopResult(scene)
@@ -61,7 +67,7 @@ async def test_closed_loop_against_ardupilot_sitl(tmp_path):
     truth = default_truth_dir(frames)
     writer = FrameWriter(frames, "png", truth_dir=truth, camera=view.camera)
     cfg = loop_config(tmp_path)
-    with ardupilot_sitl(tmp_path / "sitl", BINARY, params):
+    with ardupilot_sitl(tmp_path / "sitl", binary, params):
         async with contextlib.AsyncExitStack() as stack:
             # SITL waits for SERIAL0 before it runs: the ground station first
             gcs = await open_link(stack, "tcp:127.0.0.1:5760", system_id=255, component_id=190,
@@ -112,7 +118,7 @@ async def test_closed_loop_against_ardupilot_sitl(tmp_path):
     res.times["total"] = time.monotonic() - t0
     metrics = check_outcome(res, scene, hover_tol_m=1.5, hover_height_m=5.0, max_stamp_err_m=2.0)
     assert res.final_enu_m is not None and np.isfinite(res.final_enu_m).all()
-    print(f"\nArduPilot SITL ({BINARY.name}): {res.summary['capture']['frames']} frames, "
+    print(f"\nArduPilot SITL ({binary.name}): {res.summary['capture']['frames']} frames, "
           f"zone error {metrics['horizontal_error_m']} m, height {metrics['height_above_zone_m']} m; wall "
           + ", ".join(f"{k} {v:.1f} s" for k, v in res.times.items())
           + ("; final ACK lost" if res.final_ack_lost else ""))

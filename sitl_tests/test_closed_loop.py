@@ -5,8 +5,10 @@ companion, as ArduPilot routes) → capture of the frames the sim renders while 
 → perception from the captured frames' own ground truth (``oracle="all"`` on the bundle the daemon
 wrote, truth matched by pixels) → zones → DDTO trajectory → mission upload, verified → AUTO: the
 sim flies it → the vehicle ends hovering over the selected zone, which is safe in the scene's
-ground truth and has a UGV path to the entrance.  On a culvert and a vent scene, and the culvert
-again with 20 % packet loss on the companion link.  240x180 frames, ~16 per survey.
+ground truth and has a UGV path to the entrance.  On a culvert and a vent scene, the culvert again
+with the read-back served strictly in sequence (as PX4 and MAVSDK serve it), and with 20 % packet
+loss on the companion link.  240x180 frames, ~16 per survey.  The sim stores the mission as
+ArduCopter does (folded frames, centimetre altitudes, rewritten parameters).
 """
 
 from __future__ import annotations
@@ -32,9 +34,9 @@ def _report(name, res, metrics):
           + ("; ACCEPTED ACK lost (trigger_survey took IN_PROGRESS as its result)" if res.accepted_ack_lost else ""))
 
 
-@pytest.mark.parametrize("kind", ["culvert", "vent"])
-async def test_closed_loop_lands_the_ugv_next_to_the_entrance(tmp_path, kind):
-    res = await fly_closed_loop(tmp_path, kind)
+@pytest.mark.parametrize("kind,strict_readback", [("culvert", False), ("vent", False), ("culvert", True)])
+async def test_closed_loop_lands_the_ugv_next_to_the_entrance(tmp_path, kind, strict_readback):
+    res = await fly_closed_loop(tmp_path, kind, strict_readback=strict_readback)
     assert res.trigger is not None and res.trigger.ok, res.trigger
     assert res.trigger.progress, "no IN_PROGRESS ACKs reached the ground station"
     metrics = check_outcome(res, res.scene, hover_height_m=HOVER_HEIGHT_M)
