@@ -82,6 +82,14 @@ class LossyUdpProxy:
     def drop(self, p: float) -> None:
         self._fate.drop = float(p)
 
+    @property
+    def dup(self) -> float:
+        return self._fate.dup
+
+    @dup.setter
+    def dup(self, p: float) -> None:
+        self._fate.dup = float(p)
+
     def lost_messages(self, direction: str, msgid: int) -> list[int | None]:
         """The seq fields of the ``msgid`` messages the rule dropped going ``direction`` ("up": to upstream)."""
         return [seq for d, m, seq in self.lost if d == direction and m == msgid]

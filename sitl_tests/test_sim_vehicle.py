@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from mission.sim.mission import DO_CHANGE_SPEED, DO_WINCH, NAV_LAND, NAV_LOITER_TIME, NAV_WAYPOINT
+from mission.sim.mission import DO_CHANGE_SPEED, DO_WINCH, NAV_LAND, NAV_LOITER_TIME, NAV_WAYPOINT, SimItem
+from mission.sim.mission_server import stored_as_ardupilot
 from perception.bundle import load_image
 from perception.geometry import enu_to_geodetic
 from perception.groundtruth import read_poses_csv
@@ -173,9 +174,11 @@ def test_mission_upload_and_read_back(sim_vehicle):
         assert (back[0].x, back[0].y) == (round(origin[0] * 1e7), round(origin[1] * 1e7))  # seq 0 = home
         for want, got in zip(items[1:], back[1:], strict=True):
             seq, frame, cmd, params, lat, lon, alt = want
-            assert (got.seq, got.frame, got.command) == (seq, frame, cmd)
-            assert got.x == round(lat * 1e7) and got.y == round(lon * 1e7) and got.z == pytest.approx(alt)
-            np.testing.assert_allclose([got.param1, got.param2, got.param3, got.param4], params, equal_nan=True)
+            stored = stored_as_ardupilot(SimItem(seq, frame, cmd, *params, round(lat * 1e7), round(lon * 1e7), alt))
+            assert (got.seq, got.frame, got.command) == (seq, stored.frame, cmd)  # frames folded as ArduPilot does
+            assert got.x == round(lat * 1e7) and got.y == round(lon * 1e7) and abs(got.z - alt) < 0.01
+            np.testing.assert_allclose([got.param1, got.param2, got.param3, got.param4],
+                                       [stored.param1, stored.param2, stored.param3, stored.param4], equal_nan=True)
         # an item with NaN where ArduPilot reads it (LOITER_TIME param4) is rejected; the old mission stays
         bad = mission_items(origin, [(5, 5, 10)], tail=[(NAV_LOITER_TIME, (5, 0, 0, math.nan), (5, 5, 10))])
         result, _ = upload(c, bad)
