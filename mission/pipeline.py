@@ -160,21 +160,24 @@ def _segment(run: _Run, recon: Reconstruction) -> SemanticCloud:
 def _targets(
     cloud: SemanticCloud, override: tuple[float, float, float] | None, hint: tuple[float, float, float] | None,
     max_points: int,
-) -> list[dict[str, Any]]:
-    """The hidden entrance to plan for, best first: ``--target``, then the opening (class 10) that
-    segmentation found, then the survey's ``target_hint`` when segmentation found none."""
-    from perception.segmentation.targets import entrance_target, targets_report
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The hidden entrance to plan for, best first: ``--target``, then the credible opening found
+    from appearance and geometry (perception/segmentation/openings.py), then the survey's
+    ``target_hint`` when none is credible; and every opening candidate with its evidence."""
+    from perception.segmentation.openings import best_opening, evidence_report
+    from perception.segmentation.targets import targets_report
 
     def point(xyz: tuple[float, float, float], method: str) -> dict[str, Any]:
         return {"class": 10, "instance": -1, "xyz": [float(v) for v in xyz], "confidence": None, "method": method}
 
     targets = [point(override, "override")] if override is not None else []
-    found = entrance_target(cloud, max_points)
+    found, judged = best_opening(cloud, max_points)
     if found is not None:
-        targets.extend(targets_report([found]))
+        entry = targets_report([found.target])[0]
+        targets.append({**entry, "confidence": found.confidence, "evidence": evidence_report(found)})
     elif hint is not None:
         targets.append(point(hint, "survey hint"))
-    return targets
+    return targets, [evidence_report(e) for e in judged]
 
 
 # ---------------------------------------------------------------- driver
@@ -260,7 +263,8 @@ def _run_stages(
         cloud = _oracle_semantics(run, recon) if sem_oracle else _segment(run, recon)
         atomic.write_npz(out / "cloud.npz", xyz=cloud.xyz, class_id=cloud.class_id, instance_id=cloud.instance_id,
                          confidence=cloud.confidence)
-        run.report["targets"] = _targets(cloud, target_xyz, b.meta.target_hint, config.segmentation.medoid_max_points)
+        run.report["targets"], run.report["opening_candidates"] = _targets(
+            cloud, target_xyz, b.meta.target_hint, config.segmentation.medoid_max_points)
     if stop_after == "segment":
         return None
 
@@ -270,7 +274,10 @@ def _run_stages(
     if stop_after == "traversability":
         return None
     if not run.report["targets"]:
-        raise NoSafeZone("no target: segmentation found no opening and the survey has no target hint")
+        cands = run.report["opening_candidates"]
+        why = "; ".join(c["verdict"] for c in cands[:3]) if cands else "no opening seen"
+        raise NoSafeZone(f"no target: no credible opening ({len(cands)} candidates: {why}) and no --target "
+                         "or survey target hint")
 
     target = np.asarray(run.report["targets"][0]["xyz"], dtype=np.float64)
     with run.stage("zones"):

@@ -207,9 +207,16 @@ def synthesize(params: SynthParams, out_dir: str | Path, progress: Callable[[int
 
 
 def synthesize_with_stats(
-    params: SynthParams, out_dir: str | Path, progress: Callable[[int, int], None] | None = None
+    params: SynthParams,
+    out_dir: str | Path,
+    progress: Callable[[int, int], None] | None = None,
+    scene_hook: Callable[[SynthScene], SynthScene] | None = None,
+    frame_hook: Callable[[np.ndarray, int], np.ndarray] | None = None,
 ) -> SynthResult:
-    """:func:`synthesize`, returning timings and the bundle size as well."""
+    """:func:`synthesize`, returning timings and the bundle size as well.
+
+    ``scene_hook`` may repaint the scene (same geometry and classes) before anything is rendered,
+    ``frame_hook(rgb, i)`` may alter each rendered frame (e.g. another camera's colours and JPEG)."""
     p = params
     root = Path(out_dir)
     if root.exists() and not root.is_dir():
@@ -221,6 +228,8 @@ def synthesize_with_stats(
                 f.unlink()
     t0 = time.perf_counter()
     scene, flight = plan_scene(p)
+    if scene_hook is not None:
+        scene = scene_hook(scene)
     cam = camera_for(p)
     truth_full = traversability_truth(scene, p.criteria)
     truth = downsample_truth(truth_full, p.gt_res, p.criteria.classes)
@@ -258,6 +267,8 @@ def synthesize_with_stats(
                 T, cam, RenderOptions(noise_std=p.sensor_noise, vignetting=0.15, seed=p.seed * 100003 + i)
             )
             t_render += time.perf_counter() - t1
+            if frame_hook is not None:
+                rgb = frame_hook(rgb, i)
             writer.add_frame(rgb, float(flight.frame_times[i]), index=i)
             atomic.write_npy(gt / "depth" / f"{i:06d}.npy", depth)
             atomic.write_image(gt / "labels" / f"{i:06d}.png", labels)
