@@ -40,7 +40,7 @@ class BundleSpec:
     def params(self, width: int, height: int, frames: int) -> SynthParams:
         return SynthParams(scene=self.kind, seed=self.seed, altitude=self.altitude_m, frames=frames, width=width,
                            height=height, fx=self.altitude_m / self.gsd_m,
-                           path_m=float(np.clip(0.3 * frames * width * self.gsd_m, 4.0, 40.0)), scene_res=0.05 if self.gsd_m < 0.07 else 0.1,
+                           path_m=float(np.clip(0.3 * frames * width * self.gsd_m, 4.0, 40.0)), scene_res=0.1,
                            sensor_noise=0.0)
 
 

@@ -1,0 +1,141 @@
+"""Per-class confusion of terrain classifiers on held-out photo-textured bundles and on brighton_beach.
+
+Bundles (``groundtruth/labels``): every frame at the classical backend's working scale, regions
+from its proposer with height cues from the bundle's true depth and poses (as at run time with a
+metric reconstruction), each pixel scored against its true label.  brighton_beach (no labels,
+only the pseudo-ground-truth ``terrain.npz`` class grid): every frame is classified by colour
+alone (no metric depth there), and each known DSM cell is scored in the frame where it projects
+nearest the image centre (as the data set's ortho was made; fx = ``fx_fit_to_dsm``).  Several
+models are scored in the same run, so the shipped model is the baseline.
+
+    python benchmarks/eval_terrain_confusion.py --model old=/tmp/old.pt --model new=weights.pt \
+        --bundles B1 B2 --brighton ../shared/data/brighton_beach --md OUT.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from perception.bundle import read_bundle
+from perception.groundtruth import read_depth, read_label, read_poses_csv, read_terrain
+from perception.segmentation.classical import ClassicalParams, working_image
+from perception.segmentation.height_cues import height_cues
+from perception.segmentation.masks import resize_labels
+from perception.segmentation.terrain_classifier import TerrainClassifier, load_classifier
+
+NAMES = ("unknown", "paved", "soil", "grass", "gravel", "rock", "water", "vegetation", "structure", "vehicle", "opening")
+C = len(NAMES)
+
+
+def _predict(clf: TerrainClassifier, small: np.ndarray, cues, params: ClassicalParams) -> np.ndarray:
+    regions = params.proposer.labels(small, None if cues is None else cues.above)
+    ids, probs, _ = clf.classify_regions(small, regions, cues)
+    lut = np.zeros(int(ids.max()) + 1 if len(ids) else 1, np.int64)
+    lut[ids] = probs.argmax(1)
+    return np.where(regions >= 0, lut[np.clip(regions, 0, None)], 0)
+
+
+def bundle_confusion(clf: TerrainClassifier, bundles: list[str], params: ClassicalParams) -> np.ndarray:
+    conf = np.zeros((C, C), np.int64)
+    for b in bundles:
+        bundle = read_bundle(b, check_images=False)
+        gt = bundle.groundtruth
+        pidx, T = read_poses_csv(gt / "poses.csv")
+        pose = dict(zip(pidx.tolist(), T, strict=True))
+        for pos, rec in enumerate(bundle.frames):
+            small = working_image(bundle.load_frame(pos).image, params.working_scale)
+            cues = height_cues(read_depth(gt / "depth" / f"{rec.index:06d}.npy"), bundle.camera.K, pose[rec.index],
+                               small.shape[:2], params.height)
+            pred = _predict(clf, small, cues, params)
+            truth = resize_labels(read_label(gt / "labels" / f"{rec.index:06d}.png"), *small.shape[:2])
+            ok = truth > 0
+            conf += np.bincount(truth[ok].astype(np.int64) * C + pred[ok], minlength=C * C).reshape(C, C)
+    return conf
+
+
+def brighton_confusion(clf: TerrainClassifier, root: Path, params: ClassicalParams) -> np.ndarray:
+    terrain = read_terrain(root / "groundtruth" / "terrain.npz")
+    cam = json.loads((root / "camera.json").read_text())
+    s = params.working_scale
+    fx, cx, cy = cam["fx_fit_to_dsm"] * s, (cam["width"] * s - 1) / 2, (cam["height"] * s - 1) / 2
+    rows, cols = np.nonzero(np.isfinite(terrain.height) & (terrain.class_id > 0))
+    world = np.column_stack([terrain.x0 + (cols + 0.5) * terrain.res, terrain.y0 + (rows + 0.5) * terrain.res,
+                             terrain.height[rows, cols], np.ones(len(rows))])
+    truth = terrain.class_id[rows, cols].astype(np.int64)
+    best_r = np.full(len(rows), np.inf)
+    best_pred = np.zeros(len(rows), np.int64)
+    pidx, T = read_poses_csv(root / "groundtruth" / "poses.csv")
+    for i, T_wc in zip(pidx, T, strict=True):
+        img = cv2.cvtColor(cv2.imread(str(root / "frames" / f"{int(i):06d}.jpg")), cv2.COLOR_BGR2RGB)
+        small = working_image(img, s)
+        pc = (np.linalg.inv(T_wc) @ world.T).T
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = fx * pc[:, 0] / z + cx, fx * pc[:, 1] / z + cy
+        h, w = small.shape[:2]
+        inside = (z > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+        r = np.hypot(u - cx, v - cy)
+        take = inside & (r < best_r)
+        if not take.any():
+            continue
+        pred = _predict(clf, small, None, params)
+        best_r[take] = r[take]
+        best_pred[take] = pred[np.round(v[take]).astype(int), np.round(u[take]).astype(int)]
+    seen = np.isfinite(best_r)
+    return np.bincount(truth[seen] * C + best_pred[seen], minlength=C * C).reshape(C, C)
+
+
+def miou(conf: np.ndarray) -> tuple[float, dict[int, float]]:
+    inter = np.diag(conf).astype(float)
+    union = conf.sum(0) + conf.sum(1) - inter
+    iou = {k: float(inter[k] / union[k]) for k in range(1, C) if conf[k].sum() > 0}
+    return float(np.mean(list(iou.values()))) if iou else float("nan"), iou
+
+
+def markdown(title: str, conf: np.ndarray) -> str:
+    m, iou = miou(conf)
+    present = [k for k in range(1, C) if conf[k].sum() > 0]
+    lines = [f"### {title}: mIoU {m:.3f} over {len(present)} classes", "",
+             "rows: ground truth, columns: predicted, each row in % of its pixels/cells (n = its count)", "",
+             "| truth \\ pred | " + " | ".join(NAMES[k][:5] for k in range(C)) + " | n | IoU |",
+             "|" + "---|" * (C + 3)]
+    for k in present:
+        row = conf[k] / max(conf[k].sum(), 1) * 100
+        lines.append(f"| {NAMES[k]} | " + " | ".join(f"{v:.0f}" for v in row) + f" | {conf[k].sum()} | {iou[k]:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", action="append", required=True, help="NAME=PATH (repeatable)")
+    ap.add_argument("--bundles", nargs="*", default=[])
+    ap.add_argument("--brighton", default=None)
+    ap.add_argument("--md", default=None, help="write the markdown here too")
+    a = ap.parse_args()
+    params = ClassicalParams()
+    parts = []
+    for spec in a.model:
+        name, path = spec.split("=", 1)
+        clf = load_classifier(path)
+        if a.bundles:
+            c = bundle_confusion(clf, a.bundles, params)
+            parts.append(markdown(f"{name} on held-out photo-textured bundles ({len(a.bundles)})", c))
+            print(name, "held-out mIoU", round(miou(c)[0], 3), flush=True)
+        if a.brighton:
+            c = brighton_confusion(clf, Path(a.brighton), params)
+            parts.append(markdown(f"{name} on brighton_beach (pseudo ground truth, colour only)", c))
+            print(name, "brighton mIoU", round(miou(c)[0], 3), flush=True)
+    text = "\n".join(parts)
+    print(text)
+    if a.md:
+        Path(a.md).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
