@@ -100,3 +100,22 @@ def test_no_opening_points_gives_nothing_and_bad_params_are_refused() -> None:
     assert best_opening(_cloud(xy, z, np.full(len(z), GRASS)), 100) == (None, [])
     with pytest.raises(InputError):
         OpeningParams(ring_m=(2.0, 1.0))
+
+
+def test_the_pipeline_targets_only_a_credible_opening_and_keep_the_override_first() -> None:
+    from mission.pipeline import _targets
+
+    xy, z = _ground()
+    cls = np.full(len(z), GRASS)
+    cls[_square(xy, 0.0, 0.0, 0.6)] = OPENING  # a dark patch on flat ground: no evidence of a void
+    cloud = _cloud(xy, z, cls)
+    targets, candidates = _targets(cloud, None, None, 2000)
+    assert targets == [] and len(candidates) == 1 and "no recess" in candidates[0]["verdict"]
+    targets, _ = _targets(cloud, (1.0, 2.0, 0.0), None, 2000)
+    assert [t["method"] for t in targets] == ["override"]
+    shaft = _square(xy, 0.0, 0.0, 0.6)
+    z[shaft] = -0.7
+    targets, _ = _targets(_cloud(xy, z, cls), (1.0, 2.0, 0.0), None, 2000)
+    assert [t["method"] for t in targets] == ["override", "medoid"]
+    assert targets[1]["confidence"] == pytest.approx(0.8, abs=1e-4)
+    assert targets[1]["evidence"]["verdict"] == "credible"

@@ -75,3 +75,14 @@ def test_randomise_frame_is_deterministic_per_seed_and_keeps_shape() -> None:
     assert a.shape == img.shape and a.dtype == np.uint8
     np.testing.assert_array_equal(a, b)
     assert np.abs(a.astype(int) - c.astype(int)).mean() > 1.0
+
+
+def test_bank_samples_give_each_class_regions_without_height_cues(tmp_path: Path) -> None:
+    from mission.sim.texture_bank.patches import bank_samples
+    from perception.segmentation.descriptors import N_FEATURES
+
+    root, crops = _fake_data(tmp_path)
+    feats, labels = bank_samples(load_bank(root, "train", crops), per_class=15, seed=1)
+    assert feats.shape[1] == N_FEATURES and len(labels) >= 15
+    assert set(labels.tolist()) == {3}
+    assert np.all(feats[:, -1] == 0)  # coverage flag: no height cues

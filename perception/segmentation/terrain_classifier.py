@@ -36,7 +36,7 @@ log = logging.getLogger("dropzone.segmentation")
 
 #: Shipped weights, made by ``dropzone train-terrain`` (see ``weights/README.md``).
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "terrain_default.pt"
-_HIDDEN = 64
+_HIDDEN = 128
 
 
 def _mlp(n_in: int, hidden: int) -> nn.Module:
