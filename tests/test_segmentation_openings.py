@@ -37,19 +37,33 @@ def test_a_grated_shaft_below_the_ground_is_credible_and_located() -> None:
     found, judged = best_opening(_cloud(xy, z, cls), max_points=2000)
     assert found is not None and len(judged) == 1
     assert np.hypot(*(found.target.xyz[:2] - [1.0, -2.0])) < 0.3
-    assert found.recess_m == pytest.approx(0.7, abs=0.05)
+    assert found.recess_m == pytest.approx(0.7, abs=0.05) and found.enclosure == 1.0
     assert found.confidence == pytest.approx(0.8, abs=1e-4)  # full geometric score: appearance alone
     assert evidence_report(found)["verdict"] == "credible"
 
 
-def test_a_culvert_mouth_at_the_foot_of_an_embankment_is_credible() -> None:
+def test_a_culvert_mouth_recessed_into_an_embankment_is_credible() -> None:
     xy, z = _ground()
     cls = np.full(len(z), GRASS)
-    z[:] = np.clip(xy[:, 1] - 0.5, 0, None) * 0.6  # the embankment rises north of y = 0.5
-    mouth = _square(xy, 0.0, 0.0, 0.5)
-    cls[mouth] = OPENING
-    found, _ = best_opening(_cloud(xy, z, cls), max_points=2000)
-    assert found is not None and found.relief_m > 1.0
+    z[:] = np.clip(xy[:, 1] + 0.5, 0, None) * 0.6  # the embankment rises north of y = -0.5
+    wings = (np.abs(xy[:, 0]) < 1.3) & (xy[:, 1] > -0.5) & (xy[:, 1] < 3.0)
+    z[wings], cls[wings] = np.maximum(z[wings], 1.5), STRUCT
+    mouth = (np.abs(xy[:, 0]) < 0.8) & (xy[:, 1] > -0.5) & (xy[:, 1] < 2.5)
+    z[mouth], cls[mouth] = -0.1, OPENING  # the pipe's floor, cut into the slope between the wing walls
+    found, _ = best_opening(_cloud(xy, z, cls), max_points=4000)
+    assert found is not None and found.enclosure >= 0.6 and found.relief_m > 1.0
+    assert abs(found.target.xyz[0]) < 0.3
+
+
+def test_a_shadow_at_the_foot_of_a_wall_is_not_an_opening() -> None:
+    xy, z = _ground()
+    cls = np.full(len(z), GRASS)
+    building = xy[:, 1] > 0.6
+    z[building], cls[building] = 4.0, STRUCT
+    shadow = (np.abs(xy[:, 0]) < 1.0) & (xy[:, 1] > -0.4) & (xy[:, 1] <= 0.6)
+    cls[shadow] = OPENING
+    found, judged = best_opening(_cloud(xy, z, cls), max_points=4000)
+    assert found is None and judged[0].enclosure <= 0.5 and "not a void" in judged[0].verdict
 
 
 def test_a_dark_patch_on_flat_ground_is_not_an_opening() -> None:
@@ -58,7 +72,7 @@ def test_a_dark_patch_on_flat_ground_is_not_an_opening() -> None:
     cls[_square(xy, 0.0, 0.0, 0.6)] = OPENING
     found, judged = best_opening(_cloud(xy, z, cls), max_points=2000)
     assert found is None
-    assert "no recess" in judged[0].verdict
+    assert "not a void" in judged[0].verdict
 
 
 def test_an_opening_on_a_roof_top_is_rejected() -> None:
@@ -110,7 +124,7 @@ def test_the_pipeline_targets_only_a_credible_opening_and_keep_the_override_firs
     cls[_square(xy, 0.0, 0.0, 0.6)] = OPENING  # a dark patch on flat ground: no evidence of a void
     cloud = _cloud(xy, z, cls)
     targets, candidates = _targets(cloud, None, None, 2000)
-    assert targets == [] and len(candidates) == 1 and "no recess" in candidates[0]["verdict"]
+    assert targets == [] and len(candidates) == 1 and "not a void" in candidates[0]["verdict"]
     targets, _ = _targets(cloud, (1.0, 2.0, 0.0), None, 2000)
     assert [t["method"] for t in targets] == ["override"]
     shaft = _square(xy, 0.0, 0.0, 0.6)

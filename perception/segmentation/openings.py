@@ -4,9 +4,10 @@ Segmentation's opening (class 10) points are clustered (as :func:`~.targets.entr
 each cluster is then judged on the metric cloud around it:
 
 * **appearance**: the cluster's mean opening probability (dark void, grate) from segmentation;
-* **geometry**: a recess (the cluster lies below the median of a ring around it, as a shaft or a
-  pipe mouth does) or relief beside it (a slope or wall rises within the ring: a culvert in an
-  embankment, a vent in a wall);
+* **geometry**: enclosure, the share of 8 azimuth sectors of a ring around the cluster whose
+  ground rises at least ``min_rise_m`` above it: a shaft is enclosed on all sides, a culvert
+  mouth recessed into an embankment on three (wing walls and the slope), while a dark patch on
+  flat ground scores 0 and a shadow at the foot of a straight wall at most one half;
 * **vetoes**: an opening well above the local ground (a roof top, a vehicle's roof), or one with
   vehicle points close around it, is no entrance (vehicle points never count as relief).
 
@@ -42,8 +43,8 @@ class OpeningParams:
     min_points: int = 3
     ring_m: tuple[float, float] = (0.75, 4.0)
     ground_radius_m: float = 10.0
-    min_recess_m: float = 0.15
-    min_relief_m: float = 0.5
+    min_rise_m: float = 0.25
+    min_enclosure: float = 0.6
     max_above_ground_m: float = 1.2
     vehicle_radius_m: float = 2.0
     max_vehicle_share: float = 0.2
@@ -65,6 +66,7 @@ class OpeningEvidence:
     appearance: float
     recess_m: float
     relief_m: float
+    enclosure: float
     above_ground_m: float
     vehicle_share: float
     confidence: float
@@ -104,24 +106,39 @@ def _judge(cloud: SemanticCloud, members: np.ndarray, tree: cKDTree, max_points:
     vehicle = float(np.mean(cloud.class_id[close] == _VEHICLE)) if len(close) else 0.0
     ring = near[(d >= p.ring_m[0]) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
     if len(ring) < 10:
-        return OpeningEvidence(target, appearance, 0.0, 0.0, 0.0, 0.0, 0.0, "too few points around it to judge")
+        return OpeningEvidence(target, appearance, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "too few points around it to judge")
     zr = cloud.xyz[ring, 2]
     recess = float(np.median(zr) - z_open)
     relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
+    enclosure = _enclosure(cloud.xyz[ring] - rep, z_open - rep[2], p.min_rise_m)
     above = float(z_open - np.percentile(cloud.xyz[near, 2], 10))
-    geo = float(np.clip(max(recess / 0.5, (relief - 0.3) / 1.0), 0.0, 1.0))
-    conf = appearance * (0.5 + 0.5 * geo)
+    conf = appearance * (0.5 + 0.5 * enclosure)
     if vehicle > p.max_vehicle_share:
         verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
     elif above > p.max_above_ground_m:
         verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
-    elif recess < p.min_recess_m and relief < p.min_relief_m:
-        verdict = f"no recess ({recess:.2f} m) and no slope or wall beside it ({relief:.2f} m relief)"
+    elif enclosure < p.min_enclosure:
+        verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
+                   f"(recess {recess:.2f} m, relief {relief:.2f} m)")
     elif conf < p.min_confidence:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
     else:
         verdict = "credible"
-    return OpeningEvidence(target, appearance, recess, relief, above, vehicle, float(conf), verdict)
+    return OpeningEvidence(target, appearance, recess, relief, enclosure, above, vehicle, float(conf), verdict)
+
+
+def _enclosure(rel: np.ndarray, z_open_rel: float, min_rise_m: float, sectors: int = 8) -> float:
+    """Share of the azimuth sectors (with points) of ``rel`` (N, 3), positions relative to the
+    opening, whose median height rises ``min_rise_m`` above the opening's height ``z_open_rel``."""
+    k = np.floor((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
+    high, seen = 0, 0
+    for s in range(sectors):
+        z = rel[k == s, 2]
+        if len(z) < 3:
+            continue
+        seen += 1
+        high += int(np.median(z) - z_open_rel >= min_rise_m)
+    return high / seen if seen else 0.0
 
 
 def judge_openings(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None
@@ -147,5 +164,5 @@ def evidence_report(e: OpeningEvidence) -> dict:
     """The evidence of one candidate for ``report.json`` (metres, shares, confidence, verdict)."""
     return {"xyz": [float(v) for v in e.target.xyz], "points": e.target.n_points,
             "appearance": round(e.appearance, 3), "recess_m": round(e.recess_m, 3), "relief_m": round(e.relief_m, 3),
-            "above_ground_m": round(e.above_ground_m, 3), "vehicle_share": round(e.vehicle_share, 3),
-            "confidence": round(e.confidence, 3), "verdict": e.verdict}
+            "enclosure": round(e.enclosure, 3), "above_ground_m": round(e.above_ground_m, 3),
+            "vehicle_share": round(e.vehicle_share, 3), "confidence": round(e.confidence, 3), "verdict": e.verdict}
