@@ -28,7 +28,8 @@ from perception.segmentation.height_cues import height_cues
 from perception.segmentation.masks import resize_labels
 from perception.segmentation.terrain_classifier import TerrainClassifier, load_classifier
 
-NAMES = ("unknown", "paved", "soil", "grass", "gravel", "rock", "water", "vegetation", "structure", "vehicle", "opening")
+NAMES = ("unknown", "paved", "soil", "grass", "gravel", "rock", "water", "vegetation", "structure", "vehicle",
+         "opening")
 C = len(NAMES)
 
 

@@ -47,7 +47,8 @@ class BundleSpec:
 def bundle_spec(seed: int) -> BundleSpec:
     """A deterministic random :class:`BundleSpec` for ``seed``."""
     rng = np.random.default_rng([seed, 18])
-    return BundleSpec(SCENE_KINDS[seed % len(SCENE_KINDS)], seed, float(rng.uniform(15, 45)), float(rng.uniform(0.02, 0.10)))
+    kind = SCENE_KINDS[seed % len(SCENE_KINDS)]
+    return BundleSpec(kind, seed, float(rng.uniform(15, 45)), float(rng.uniform(0.02, 0.10)))
 
 
 def write_bundle(spec: BundleSpec, bank: TextureBank, out_dir: str | Path, width: int = 320, height: int = 240,

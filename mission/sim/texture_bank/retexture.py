@@ -55,7 +55,11 @@ def _class_texture(crops: tuple[Crop, ...], shape: tuple[int, int], res_m: float
                    rng: np.random.Generator) -> np.ndarray:
     picks = rng.choice(len(crops), size=min(2, len(crops)), replace=False)
     tex = [_tiled(_oriented(crops[int(i)], res_m, rng), shape, rng) for i in picks]
-    out = tex[0] if len(tex) == 1 else tex[0] * (m := _blend_mask(shape, res_m, rng))[..., None] + tex[1] * (1 - m[..., None])
+    if len(tex) == 1:
+        out = tex[0]
+    else:
+        m = _blend_mask(shape, res_m, rng)[..., None]
+        out = tex[0] * m + tex[1] * (1 - m)
     return out * rng.uniform(0.92, 1.08, 3).astype(np.float32)
 
 
