@@ -133,3 +133,13 @@ def test_the_pipeline_targets_only_a_credible_opening_and_keep_the_override_firs
     assert [t["method"] for t in targets] == ["override", "medoid"]
     assert targets[1]["confidence"] == pytest.approx(0.8, abs=1e-4)
     assert targets[1]["evidence"]["verdict"] == "credible"
+
+
+def test_a_dark_mouth_face_in_a_slope_is_credible_without_enclosure() -> None:
+    xy, z = _ground()
+    cls = np.full(len(z), GRASS)
+    z[:] = np.clip(xy[:, 1], 0, None) * 0.8  # an embankment rising north of y = 0
+    face = (np.abs(xy[:, 0]) < 0.8) & (xy[:, 1] > -0.5) & (xy[:, 1] < 1.5)
+    cls[face] = OPENING  # the dark mouth seen down the slope: it spans 1.2 m of height
+    found, _ = best_opening(_cloud(xy, z, cls), max_points=4000)
+    assert found is not None and found.face_m >= 0.8 and found.enclosure < 0.6

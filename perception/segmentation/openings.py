@@ -7,7 +7,9 @@ each cluster is then judged on the metric cloud around it:
 * **geometry**: enclosure, the share of 8 azimuth sectors of a ring around the cluster whose
   ground rises at least ``min_rise_m`` above it: a shaft is enclosed on all sides, a culvert
   mouth recessed into an embankment on three (wing walls and the slope), while a dark patch on
-  flat ground scores 0 and a shadow at the foot of a straight wall at most one half;
+  flat ground scores 0 and a shadow at the foot of a straight wall at most one half; or a dark
+  face: the cluster itself spans at least ``min_face_m`` of height (a mouth the UGV could drive
+  into, seen down its face) with ``min_relief_m`` of slope or wall around it;
 * **vetoes**: an opening well above the local ground (a roof top, a vehicle's roof), or one with
   vehicle points close around it, is no entrance (vehicle points never count as relief).
 
@@ -45,6 +47,8 @@ class OpeningParams:
     ground_radius_m: float = 10.0
     min_rise_m: float = 0.25
     min_enclosure: float = 0.6
+    min_face_m: float = 0.8
+    min_relief_m: float = 0.5
     max_above_ground_m: float = 1.2
     vehicle_radius_m: float = 2.0
     max_vehicle_share: float = 0.2
@@ -67,6 +71,7 @@ class OpeningEvidence:
     recess_m: float
     relief_m: float
     enclosure: float
+    face_m: float
     above_ground_m: float
     vehicle_share: float
     confidence: float
@@ -106,25 +111,27 @@ def _judge(cloud: SemanticCloud, members: np.ndarray, tree: cKDTree, max_points:
     vehicle = float(np.mean(cloud.class_id[close] == _VEHICLE)) if len(close) else 0.0
     ring = near[(d >= p.ring_m[0]) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
     if len(ring) < 10:
-        return OpeningEvidence(target, appearance, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "too few points around it to judge")
+        return OpeningEvidence(target, appearance, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "too few points around it to judge")
     zr = cloud.xyz[ring, 2]
     recess = float(np.median(zr) - z_open)
     relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
     enclosure = _enclosure(cloud.xyz[ring] - rep, z_open - rep[2], p.min_rise_m)
+    face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
     above = float(z_open - np.percentile(cloud.xyz[near, 2], 10))
-    conf = appearance * (0.5 + 0.5 * enclosure)
+    is_face = face >= p.min_face_m and relief >= p.min_relief_m
+    conf = appearance * (0.5 + 0.5 * max(enclosure, min(1.0, face / 1.5) if is_face else 0.0))
     if vehicle > p.max_vehicle_share:
         verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
     elif above > p.max_above_ground_m:
         verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
-    elif enclosure < p.min_enclosure:
+    elif enclosure < p.min_enclosure and not is_face:
         verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
-                   f"(recess {recess:.2f} m, relief {relief:.2f} m)")
+                   f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
     elif conf < p.min_confidence:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
     else:
         verdict = "credible"
-    return OpeningEvidence(target, appearance, recess, relief, enclosure, above, vehicle, float(conf), verdict)
+    return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, float(conf), verdict)
 
 
 def _enclosure(rel: np.ndarray, z_open_rel: float, min_rise_m: float, sectors: int = 8) -> float:
@@ -164,5 +171,5 @@ def evidence_report(e: OpeningEvidence) -> dict:
     """The evidence of one candidate for ``report.json`` (metres, shares, confidence, verdict)."""
     return {"xyz": [float(v) for v in e.target.xyz], "points": e.target.n_points,
             "appearance": round(e.appearance, 3), "recess_m": round(e.recess_m, 3), "relief_m": round(e.relief_m, 3),
-            "enclosure": round(e.enclosure, 3), "above_ground_m": round(e.above_ground_m, 3),
+            "enclosure": round(e.enclosure, 3), "face_m": round(e.face_m, 3), "above_ground_m": round(e.above_ground_m, 3),
             "vehicle_share": round(e.vehicle_share, 3), "confidence": round(e.confidence, 3), "verdict": e.verdict}
