@@ -7,9 +7,11 @@ each cluster is then judged on the metric cloud around it:
 * **geometry**: enclosure, the share of 8 azimuth sectors of a ring around the cluster whose
   ground rises at least ``min_rise_m`` above it: a shaft is enclosed on all sides, a culvert
   mouth recessed into an embankment on three (wing walls and the slope), while a dark patch on
-  flat ground scores 0 and a shadow at the foot of a straight wall at most one half; or a dark
+  flat ground scores 0; a sector that is mostly vegetation, structure or vehicle does not count,
+  so a shadow between buildings and bushes or at a wall's foot is no void; or a dark
   face: the cluster itself spans at least ``min_face_m`` of height (a mouth the UGV could drive
-  into, seen down its face) with ``min_relief_m`` of slope or wall around it;
+  into, seen down its face) with ground rising on at least ``min_slope_share`` of the sectors
+  (a slope of earth, not a building or a bush beside a shadow);
 * **vetoes**: an opening well above the local ground (a roof top, a vehicle's roof), or one with
   vehicle points close around it, is no entrance (vehicle points never count as relief).
 
@@ -34,6 +36,8 @@ from perception.types import SemanticCloud
 __all__ = ["OpeningParams", "OpeningEvidence", "judge_openings", "best_opening", "evidence_report"]
 
 _VEHICLE = 9
+#: vegetation, structure, vehicle: what rises beside a shadow, not the sides of a void in the ground
+_NOT_GROUND = (7, 8, 9)
 
 
 @dataclass(frozen=True)
@@ -48,7 +52,7 @@ class OpeningParams:
     min_rise_m: float = 0.25
     min_enclosure: float = 0.6
     min_face_m: float = 0.8
-    min_relief_m: float = 0.5
+    min_slope_share: float = 0.25
     max_above_ground_m: float = 1.2
     vehicle_radius_m: float = 2.0
     max_vehicle_share: float = 0.2
@@ -115,10 +119,11 @@ def _judge(cloud: SemanticCloud, members: np.ndarray, tree: cKDTree, max_points:
     zr = cloud.xyz[ring, 2]
     recess = float(np.median(zr) - z_open)
     relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
-    enclosure = _enclosure(cloud.xyz[ring] - rep, z_open - rep[2], p.min_rise_m)
+    enclosure = _enclosure(cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND), z_open - rep[2],
+                           p.min_rise_m)
     face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
     above = float(z_open - np.percentile(cloud.xyz[near, 2], 10))
-    is_face = face >= p.min_face_m and relief >= p.min_relief_m
+    is_face = face >= p.min_face_m and enclosure >= p.min_slope_share
     conf = appearance * (0.5 + 0.5 * max(enclosure, min(1.0, face / 1.5) if is_face else 0.0))
     if vehicle > p.max_vehicle_share:
         verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
@@ -134,9 +139,11 @@ def _judge(cloud: SemanticCloud, members: np.ndarray, tree: cKDTree, max_points:
     return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, float(conf), verdict)
 
 
-def _enclosure(rel: np.ndarray, z_open_rel: float, min_rise_m: float, sectors: int = 8) -> float:
+def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
+               sectors: int = 8) -> float:
     """Share of the azimuth sectors (with points) of ``rel`` (N, 3), positions relative to the
-    opening, whose median height rises ``min_rise_m`` above the opening's height ``z_open_rel``."""
+    opening, whose median height rises ``min_rise_m`` above the opening's height ``z_open_rel``
+    and whose points are mostly ground (``not_ground`` (N,) marks the others)."""
     k = np.floor((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
     high, seen = 0, 0
     for s in range(sectors):
@@ -144,7 +151,7 @@ def _enclosure(rel: np.ndarray, z_open_rel: float, min_rise_m: float, sectors: i
         if len(z) < 3:
             continue
         seen += 1
-        high += int(np.median(z) - z_open_rel >= min_rise_m)
+        high += int(np.median(z) - z_open_rel >= min_rise_m and not_ground[k == s].mean() < 0.5)
     return high / seen if seen else 0.0
 
 
