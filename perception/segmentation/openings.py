@@ -136,7 +136,8 @@ def _judge(cloud: SemanticCloud, members: np.ndarray, tree: cKDTree, max_points:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
     else:
         verdict = "credible"
-    return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, float(conf), verdict)
+    return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, float(conf),
+                           verdict)
 
 
 def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
@@ -178,5 +179,6 @@ def evidence_report(e: OpeningEvidence) -> dict:
     """The evidence of one candidate for ``report.json`` (metres, shares, confidence, verdict)."""
     return {"xyz": [float(v) for v in e.target.xyz], "points": e.target.n_points,
             "appearance": round(e.appearance, 3), "recess_m": round(e.recess_m, 3), "relief_m": round(e.relief_m, 3),
-            "enclosure": round(e.enclosure, 3), "face_m": round(e.face_m, 3), "above_ground_m": round(e.above_ground_m, 3),
+            "enclosure": round(e.enclosure, 3), "face_m": round(e.face_m, 3),
+            "above_ground_m": round(e.above_ground_m, 3),
             "vehicle_share": round(e.vehicle_share, 3), "confidence": round(e.confidence, 3), "verdict": e.verdict}
