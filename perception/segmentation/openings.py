@@ -115,7 +115,8 @@ def _judge(cloud: SemanticCloud, members: np.ndarray, tree: cKDTree, max_points:
     vehicle = float(np.mean(cloud.class_id[close] == _VEHICLE)) if len(close) else 0.0
     ring = near[(d >= p.ring_m[0]) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
     if len(ring) < 10:
-        return OpeningEvidence(target, appearance, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "too few points around it to judge")
+        return OpeningEvidence(target, appearance, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                               "too few points around it to judge")
     zr = cloud.xyz[ring, 2]
     recess = float(np.median(zr) - z_open)
     relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
