@@ -101,7 +101,7 @@ def naive(tmap: TraversabilityMap, target: np.ndarray, cfg: ZoneConfig) -> tuple
         dst += [b[ok], a[ok]]
         w += [ww[ok], ww[ok]]
     g = sparse.csr_matrix((np.concatenate(w), (np.concatenate(src), np.concatenate(dst))), shape=(rows * cols,) * 2)
-    goal = passable & (entrance_distance_m(tmap, target[:2], cfg.entrance_standoff_m) <= cfg.entrance_standoff_m)
+    goal = passable & (entrance_distance_m(tmap, target[:2]) <= cfg.entrance_approach_m)
     distances, pred, _ = csgraph.dijkstra(g, indices=idx[goal], min_only=True, return_predecessors=True)
     out = []
     for _, _, i, j, _ in picks:

@@ -171,7 +171,8 @@ class ZoneConfig(_Section):
     ugv_max_slope_deg: Pos = Field(20.0, description="steepest slope the UGV may drive (deg)")
     ugv_max_path_m: Pos = Field(60.0, description="longest acceptable UGV path (m)")
     ugv_min_turn_radius_m: NonNeg = Field(0.3, description="minimum turning radius of the UGV path (m)")
-    entrance_standoff_m: NonNeg = Field(1.0, description="the path ends this far before the entrance (m)")
+    entrance_approach_m: NonNeg = Field(5.0, description="UGV goal: passable ground within this distance of "
+                                                  "the entrance, the nearest preferred (m)")
 
 
 class PlannerConfig(_Section):

@@ -311,7 +311,8 @@ class TraversabilityMap:
 
 @dataclass(frozen=True)
 class Zone:
-    """A ranked deployment-zone candidate; ``xyz`` world ENU metres (z = terrain height)."""
+    """A ranked deployment-zone candidate; ``xyz`` world ENU metres (z = terrain height);
+    ``approach_m`` how far short of the entrance the UGV path ends (NaN without a path)."""
 
     rank: int
     xyz: np.ndarray
@@ -322,6 +323,7 @@ class Zone:
     ugv_path_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     ugv_path_m: float = float("nan")
     lat_lon_alt: tuple[float, float, float] | None = None
+    approach_m: float = float("nan")
 
 
 @dataclass(frozen=True)

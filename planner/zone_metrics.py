@@ -3,10 +3,12 @@
 ``zone_safe``: every ground-truth cell whose centre lies inside the selected zone's footprint disk
 (``footprint_radius_m`` about the zone, at least the cell under the zone) is on the truth grid and
 traversable.  ``zone_reachable``: the UGV path, sampled every half truth cell, crosses only
-traversable truth cells — except where it is both in its last ``entrance_standoff_m`` of arc length
-and within that standoff of the entrance region (the entrance point and the truth's class-10
-opening cells connected to it, as :func:`planner.reachability.entrance_distance_m` defines it for
-the map): there the UGV meets the opening, which truth marks untraversable by clearance.
+traversable truth cells.  The path ends at the UGV's goal, passable ground within
+``entrance_approach_m`` of the entrance, so all of it must be traversable; reports written before
+the approach distance (``zone_settings.entrance_standoff_m``, paths that ran up to the opening)
+keep their exemption: samples both in the path's last ``standoff_m`` of arc length and within that
+standoff of the entrance region (the entrance point and the truth's class-10 opening cells
+connected to it, as :func:`planner.reachability.entrance_distance_m` defines it for the map).
 ``zone_entrance_dist_m``: horizontal distance from the zone to the entrance.  Each is ``None`` when
 no zone was selected (DESIGN.md: a metric a run cannot compute is null, never omitted).  World ENU metres throughout.
 """
@@ -66,16 +68,16 @@ def footprint_safe_in_truth(truth: TerrainTruth, centre_xy: np.ndarray, radius_m
 
 
 def path_traversable_in_truth(
-    truth: TerrainTruth, path_xy: np.ndarray, entrance_xy: np.ndarray, standoff_m: float
+    truth: TerrainTruth, path_xy: np.ndarray, entrance_xy: np.ndarray, standoff_m: float = 0.0
 ) -> bool:
     """Whether the path (N, 2) crosses only traversable truth cells, samples both in its last
-    ``standoff_m`` metres and within ``standoff_m`` of the entrance region excepted."""
+    ``standoff_m`` metres and within ``standoff_m`` of the entrance region excepted (legacy reports)."""
     p = resample_path(np.asarray(path_xy, dtype=np.float64).reshape(-1, 2), 0.5 * truth.res)
     if len(p) == 0:
         return False
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))]) if len(p) > 1 else np.zeros(1)
     dist = opening_distance_m(truth.class_id == OPENING_CLASS, truth.x0, truth.y0, truth.res,
-                              np.asarray(entrance_xy, dtype=np.float64), standoff_m)
+                              np.asarray(entrance_xy, dtype=np.float64))
     i = np.floor((p[:, 1] - truth.y0) / truth.res).astype(int)
     j = np.floor((p[:, 0] - truth.x0) / truth.res).astype(int)
     inside = (i >= 0) & (i < dist.shape[0]) & (j >= 0) & (j < dist.shape[1])
@@ -98,7 +100,7 @@ def zone_safety_metrics(
     if z is None:
         return dict(_NONE)
     ent = selection.target_xyz if entrance_xyz is None else entrance_xyz
-    return _metrics(truth, z.xyz, z.ugv_path_xy, ent, selection.footprint_radius_m, selection.entrance_standoff_m)
+    return _metrics(truth, z.xyz, z.ugv_path_xy, ent, selection.footprint_radius_m, 0.0)
 
 
 def _metrics(truth: TerrainTruth, xyz: ArrayLike, path_xy: ArrayLike, entrance_xyz: ArrayLike,
@@ -119,8 +121,8 @@ def zone_metrics_from_report(
     report: dict[str, Any], truth: TerrainTruth, entrance_xyz: np.ndarray | None = None
 ) -> dict[str, Any]:
     """The same three metrics from a report.json dict: its ``selected_zone`` rank, that zone's ``xyz``
-    and ``ugv_path_xy``, and ``zone_settings`` (footprint radius, standoff; ZoneConfig defaults when
-    absent).  ``entrance_xyz`` defaults to the report's first target.  All None without a selection."""
+    and ``ugv_path_xy``, and ``zone_settings`` (footprint radius, a legacy standoff; ZoneConfig
+    defaults when absent).  ``entrance_xyz`` defaults to the report's first target.  All None without a selection."""
     rank = report.get("selected_zone")
     zones = report.get("zones") or []
     zone = next((z for z in zones if z.get("rank") == rank), None) if rank is not None else None
@@ -135,7 +137,7 @@ def zone_metrics_from_report(
             return {**_NONE, "zone_safe": footprint_safe_in_truth(truth, np.asarray(zone["xyz"])[:2], radius)}
         entrance_xyz = np.asarray(targets[0]["xyz"])
     return _metrics(truth, zone["xyz"], zone.get("ugv_path_xy") or [], entrance_xyz, radius,
-                    float(st.get("entrance_standoff_m", defaults.entrance_standoff_m)))
+                    float(st.get("entrance_standoff_m", 0.0)))
 
 
 def zone_group(inputs: EvalInputs) -> dict[str, Any]:

@@ -8,8 +8,10 @@ with a disk kernel (OpenCV), not a per-cell loop.
 
 A zone's T is the **mean** T over its footprint (every footprint cell is already >= T_th, so the
 mean rewards a uniformly good patch; the min would only repeat the threshold test).  Ranking is
-``J = (1 - λ) T + λ (1 - d / r_max)`` with ``d`` the horizontal distance from the cell centre to
-the target.  Zones are picked greedily in J order (ties: nearer the target, then lower row, then
+``J = (1 - λ) T + λ (1 - d / r_max)`` with ``d`` the UGV's route from the cell to the entrance —
+its least-cost grid path to the goal near the entrance plus the gap left there — where such a path
+exists, and the horizontal distance to the target where none does (those zones are listed as
+unreachable, never selected).  Zones are picked greedily in J order (ties: nearer the target, then lower row, then
 lower column) and each pick suppresses every candidate closer than ``separation_m``.
 
 Every pick gets a UGV path (:mod:`planner.reachability`); an unreachable pick stays in the ranked
@@ -45,6 +47,7 @@ __all__ = [
     "footprint_safe",
     "zone_candidates",
     "zone_score",
+    "rescore",
     "greedy_order",
     "rank_zones",
     "select_zones",
@@ -63,7 +66,7 @@ class ZoneSelection:
     ``zones`` in rank order (rank 1 first); ``selected`` the best-ranked reachable zone or None;
     ``reason`` why nothing was selected ("" when a zone was); ``target_xyz`` (3,) the entrance, world
     ENU m; ``n_candidates`` cells that passed the footprint test; ``footprint_radius_m`` and
-    ``entrance_standoff_m`` the settings the zones were checked with (for drawing and evaluation).
+    ``entrance_approach_m`` the settings the zones were checked with (for drawing and evaluation).
     """
 
     zones: tuple[Zone, ...]
@@ -72,7 +75,7 @@ class ZoneSelection:
     target_xyz: np.ndarray
     n_candidates: int
     footprint_radius_m: float
-    entrance_standoff_m: float
+    entrance_approach_m: float
     timings_s: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -83,8 +86,9 @@ class ZoneSelection:
 
 @dataclass(frozen=True)
 class Candidates:
-    """Candidate cells, each array (M,): ``rows``, ``cols``, world ``x``/``y`` (m), ``d`` distance to the
-    target (m), footprint-mean ``T`` and score ``J``; sorted best first (the greedy order)."""
+    """Candidate cells, each array (M,): ``rows``, ``cols``, world ``x``/``y`` (m), ``d`` the distance
+    J uses (m: straight to the target, or the UGV route once :func:`rescore` ran), footprint-mean
+    ``T`` and score ``J``; sorted best first (the greedy order)."""
 
     rows: np.ndarray
     cols: np.ndarray
@@ -138,6 +142,15 @@ def zone_candidates(tmap: TraversabilityMap, target_xy: np.ndarray, cfg: ZoneCon
     return Candidates(rows[order], cols[order], xc[cols[order]], yc[rows[order]], dd[order], tt[order], J[order])
 
 
+def rescore(cands: Candidates, route_m: np.ndarray, cfg: ZoneConfig) -> Candidates:
+    """Candidates re-scored with ``d`` = the UGV route length ``route_m`` (M,) where finite (the
+    straight distance kept where NaN: no grid path) and re-sorted best first."""
+    d = np.where(np.isfinite(route_m), route_m, cands.d)
+    J = zone_score(cands.T, d, cfg)
+    o = np.lexsort((cands.cols, cands.rows, d, -J))
+    return Candidates(cands.rows[o], cands.cols[o], cands.x[o], cands.y[o], d[o], cands.T[o], J[o])
+
+
 def greedy_order(x: np.ndarray, y: np.ndarray, separation_m: float, eligible: np.ndarray, taken: np.ndarray) -> int:
     """Index of the first candidate (in the given order) that is ``eligible`` and not ``taken``/suppressed;
     -1 when none.  ``taken`` is updated in place with the pick and everything within ``separation_m``."""
@@ -164,6 +177,7 @@ def _zone(
     return Zone(
         rank=rank, xyz=xyz, T=float(cands.T[i]), J=float(cands.J[i]), reachable=path.reachable,
         reason=path.reason, ugv_path_xy=path.xy, ugv_path_m=path.length_m, lat_lon_alt=lla,
+        approach_m=path.approach_m,
     )
 
 
@@ -196,6 +210,7 @@ def rank_zones(
     cands = zone_candidates(tmap, target[:2], cfg)
     t1 = time.perf_counter()
     reach = build_reachability(tmap, target, cfg)
+    cands = rescore(cands, reach.route_length_m(cands.rows, cands.cols), cfg)
     t2 = time.perf_counter()
     zones: list[Zone] = []
     if len(cands):
@@ -225,7 +240,7 @@ def rank_zones(
              "none" if selected is None else f"rank {selected.rank}")
     return ZoneSelection(
         zones=tuple(zones), selected=selected, reason=reason, target_xyz=target, n_candidates=len(cands),
-        footprint_radius_m=cfg.footprint_radius_m, entrance_standoff_m=cfg.entrance_standoff_m,
+        footprint_radius_m=cfg.footprint_radius_m, entrance_approach_m=cfg.entrance_approach_m,
         timings_s={"candidates": t1 - t0, "reachability": t2 - t1, "paths": t3 - t2},
     )
 

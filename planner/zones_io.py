@@ -38,7 +38,8 @@ def _num(v: float) -> float | None:
 
 def zone_dict(zone: Zone) -> dict[str, Any]:
     """One zone as report.json holds it: rank, xyz (ENU m), lat/lon/alt (None without an origin),
-    T, J, reachable, ugv_path_m (None without a path), reason, and ugv_path_xy (the smoothed path
+    T, J, reachable, ugv_path_m and approach_m (how far short of the entrance the path ends; None
+    without a path), reason, and ugv_path_xy (the smoothed path
     polyline, ENU m rounded to mm, zone first; ``dropzone evaluate`` checks it against ground truth)."""
     lat, lon, alt = zone.lat_lon_alt if zone.lat_lon_alt is not None else (None, None, None)
     return {
@@ -48,6 +49,7 @@ def zone_dict(zone: Zone) -> dict[str, Any]:
         "T": float(zone.T), "J": float(zone.J),
         "reachable": bool(zone.reachable),
         "ugv_path_m": _num(zone.ugv_path_m),
+        "approach_m": _num(zone.approach_m),
         "reason": zone.reason,
         "ugv_path_xy": np.round(np.asarray(zone.ugv_path_xy, dtype=np.float64), 3).tolist(),
     }
@@ -61,7 +63,7 @@ def zones_report(selection: ZoneSelection) -> list[dict[str, Any]]:
 def zone_settings(selection: ZoneSelection) -> dict[str, float]:
     """The settings ``dropzone evaluate`` needs to re-check the selected zone (report.json ``zone_settings``)."""
     return {"footprint_radius_m": float(selection.footprint_radius_m),
-            "entrance_standoff_m": float(selection.entrance_standoff_m)}
+            "entrance_approach_m": float(selection.entrance_approach_m)}
 
 
 def _origin(origin: tuple[float, float, float] | None) -> tuple[float, float, float]:
@@ -128,7 +130,8 @@ _TARGET = (255, 0, 255)
 def render_zones(tmap: TraversabilityMap, selection: ZoneSelection, target_xyz: np.ndarray,
                  min_size_px: int = 600) -> np.ndarray:
     """RGB image (H, W, 3) uint8: T (viridis, unknown grey) with north up, zone footprints (green
-    reachable, red not, white ring on the selected one), rank labels, UGV paths and the target."""
+    reachable, red not, white ring on the selected one), rank labels, UGV paths, the target and the
+    approach circle (``entrance_approach_m`` about it, labelled)."""
     rows, cols = tmap.shape
     scale = max(1, int(np.ceil(min_size_px / max(rows, cols))))
     t8 = (np.clip(np.where(tmap.known, tmap.T, 0.0), 0.0, 1.0) * 255).astype(np.uint8)
@@ -157,6 +160,11 @@ def render_zones(tmap: TraversabilityMap, selection: ZoneSelection, target_xyz: 
                     0.5, _SELECTED, 1, cv2.LINE_AA)
     t = tuple(int(v) for v in px(np.asarray(target_xyz, dtype=np.float64).reshape(-1)[:2])[0])
     cv2.drawMarker(img, t, _TARGET, cv2.MARKER_CROSS, max(8, 2 * r_px), max(1, scale // 2))
+    a_px = int(round(selection.entrance_approach_m / tmap.res * scale))
+    if a_px > 0:
+        cv2.circle(img, t, a_px, _TARGET, 1, cv2.LINE_AA)
+        cv2.putText(img, f"approach {selection.entrance_approach_m:.1f} m", (t[0] + 4, t[1] - a_px - 4),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, _TARGET, 1, cv2.LINE_AA)
     return img
 
 

@@ -1,4 +1,4 @@
-"""UGV reachability: passability, inflation, entrance standoff, smoothing, turning radius, limits."""
+"""UGV reachability: passability, inflation, entrance approach, smoothing, turning radius, limits."""
 
 from __future__ import annotations
 
@@ -48,12 +48,21 @@ def test_unreachable_zone_behind_water_is_kept_with_reason():
     assert np.isnan(first.ugv_path_m) and len(first.ugv_path_xy) == 0
     assert sel.selected is not None and sel.selected.reachable and sel.selected.xyz[0] < 14.0
     assert sel.selected.rank > first.rank
-    # A bridge makes the far bank reachable, over a path that crosses on the bridge.
-    bridged = rank_zones(river_map(bridge=True), target, ZoneConfig(top_k=2, separation_m=2.0))
-    far = bridged.zones[0]
-    assert far.xyz[0] > 16.0 and far.reachable, far.reason
+    # The far bank lies within entrance_approach_m (5 m) of the entrance, but across water: no goal there.
+    assert first.approach_m != first.approach_m  # NaN: no path, no goal
+    assert sel.selected.approach_m <= 1.0  # the near bank reaches the entrance itself
+    # A bridge makes the far bank reachable, over a path that crosses on the bridge; J counts that
+    # detour (the UGV route, not the straight distance), so a near-bank zone now ranks first.
+    bridged = rank_zones(river_map(bridge=True), target, ZoneConfig(top_k=3, separation_m=2.0))
+    far = next(z for z in bridged.zones if z.xyz[0] > 16.0)
+    assert far.reachable, far.reason
     crossing = far.ugv_path_xy[(far.ugv_path_xy[:, 0] > 14.0) & (far.ugv_path_xy[:, 0] < 16.0)]
     assert len(crossing) and (crossing[:, 1] > 17.5).all() and (crossing[:, 1] < 19.5).all()
+    assert bridged.zones[0].xyz[0] < 14.0 and bridged.zones[0].J > far.J
+    straight = np.hypot(*(far.xyz[:2] - target[:2]))
+    route = far.ugv_path_m + far.approach_m
+    assert route > straight + 1.5
+    assert far.J == pytest.approx(0.7 * far.T + 0.3 * (1 - route / 15.0), abs=0.01)  # grid vs smoothed length
 
 
 def test_inflation_keeps_half_width_from_obstacles():
@@ -76,7 +85,7 @@ def test_cost_prefers_high_T():
     T[:20, :] = 0.35
     tmap = make_map(T, cls)
     target = np.array([12.5, 7.0, 0.0])
-    cfg = ZoneConfig(entrance_standoff_m=0.5)
+    cfg = ZoneConfig(entrance_approach_m=0.5)
     p = build_reachability(tmap, target, cfg).path_from(*cell(2.5, 7.0))
     assert p.reachable, p.reason
     assert p.xy[:, 1].max() > 10.0 and p.xy[:, 1].min() > 5.0  # north, over good ground
@@ -110,22 +119,24 @@ def test_path_length_limit():
     target = np.array([2.0, 5.0, 0.0])
     cfg = ZoneConfig(ugv_max_path_m=30.0, r_max_m=40.0)
     p = build_reachability(tmap, target, cfg).path_from(*cell(40.0, 5.0))
-    assert not p.reachable and "ugv_max_path_m" in p.reason and p.length_m == pytest.approx(37.0, abs=0.5)
+    # The path runs from x = 40.125 to the goal cell next to the entrance at x = 2.
+    assert not p.reachable and "ugv_max_path_m" in p.reason and p.length_m == pytest.approx(38.0, abs=0.3)
+    assert p.approach_m < 0.25
     far = build_reachability(tmap, target, ZoneConfig(ugv_max_path_m=10.0)).path_from(*cell(40.0, 5.0))
     assert not far.reachable and "search window" in far.reason  # beyond any acceptable path
     p2 = build_reachability(tmap, target, ZoneConfig(ugv_max_path_m=60.0)).path_from(*cell(40.0, 5.0))
     assert p2.reachable and p2.length_m == pytest.approx(path_length_m(p2.xy))
 
 
-def test_entrance_inside_opening_ends_within_standoff():
+def test_entrance_inside_opening_ends_within_approach():
     T = np.full((60, 60), 0.9)
     cls = np.full((60, 60), 2)
     cls[28:34, 28:34] = 10  # a 1.5 m opening; the target is its centre
     T[28:34, 28:34] = 0.0
     tmap = make_map(T, cls)
     target = np.array([7.75, 7.75, 0.0])
-    cfg = ZoneConfig(entrance_standoff_m=1.0)
-    dist = entrance_distance_m(tmap, target[:2], cfg.entrance_standoff_m)
+    cfg = ZoneConfig(entrance_approach_m=1.0)
+    dist = entrance_distance_m(tmap, target[:2])
     assert dist[30, 25] == pytest.approx(0.75)  # measured from the opening's edge cells, not its centre
     p = build_reachability(tmap, target, cfg).path_from(*cell(2.0, 2.0))
     assert p.reachable, p.reason
@@ -141,8 +152,8 @@ def test_entrance_walled_in_is_unreachable_with_reason():
     cls[29:31, 29:31] = 10
     T[18:42, 18:42] = 0.0
     tmap = make_map(T, cls)
-    reach = build_reachability(tmap, np.array([7.5, 7.5, 0.0]), ZoneConfig(entrance_standoff_m=1.0))
-    assert "entrance_standoff_m" in reach.reason
+    reach = build_reachability(tmap, np.array([7.5, 7.5, 0.0]), ZoneConfig(entrance_approach_m=1.0))
+    assert "entrance_approach_m" in reach.reason
     p = reach.path_from(*cell(1.5, 1.5))
     assert not p.reachable and p.reason == reach.reason
 
@@ -178,10 +189,11 @@ def test_turning_radius_check_rejects_tight_path():
     tmap = make_map(T, cls)
     target = np.array([5.5, 1.5, 0.0])
     start = cell(9.5, 1.5)
-    ok = build_reachability(tmap, target, ZoneConfig(ugv_min_turn_radius_m=0.3)).path_from(*start)
+    cfg = ZoneConfig(ugv_min_turn_radius_m=0.3, entrance_approach_m=1.0)  # no goal just beyond the wall
+    ok = build_reachability(tmap, target, cfg).path_from(*start)
     assert ok.reachable, ok.reason
     assert ok.min_turn_radius_m >= 0.3
-    tight = build_reachability(tmap, target, ZoneConfig(ugv_min_turn_radius_m=3.0)).path_from(*start)
+    tight = build_reachability(tmap, target, cfg.model_copy(update={"ugv_min_turn_radius_m": 3.0})).path_from(*start)
     assert not tight.reachable and "turn radius" in tight.reason
     assert tight.min_turn_radius_m == pytest.approx(ok.min_turn_radius_m)
 

@@ -43,7 +43,7 @@ def test_ranking_matches_hand_computation():
     T[4, 6] = 1.0
     tmap = make_map(T, res=1.0)
     cfg = ZoneConfig(footprint_radius_m=1.0, T_th=0.6, lam=0.3, r_max_m=10.0, top_k=1, separation_m=0.0,
-                     ugv_half_width_m=0.3, entrance_standoff_m=1.0)
+                     ugv_half_width_m=0.3, entrance_approach_m=1.0)
     target = np.array([4.5, 4.5, 0.0])  # centre of cell (4, 4)
     c = zone_candidates(tmap, target[:2], cfg)
     # Cell (4, 5): footprint mean (4*0.7 + 1.0)/5 = 0.76, d = 1 -> J = 0.7*0.76 + 0.3*0.9 = 0.802
@@ -208,7 +208,8 @@ def test_zones_report_and_png(tmp_path):
     rep = zones_report(sel)
     json.dumps(rep, allow_nan=False)  # report.json is strict JSON
     assert [r["rank"] for r in rep] == [z.rank for z in sel.zones]
-    keys = {"rank", "xyz", "lat", "lon", "alt", "T", "J", "reachable", "ugv_path_m", "reason", "ugv_path_xy"}
+    keys = {"rank", "xyz", "lat", "lon", "alt", "T", "J", "reachable", "ugv_path_m", "approach_m", "reason",
+            "ugv_path_xy"}
     assert all(set(r) == keys for r in rep)
     assert all(np.allclose(np.reshape(r["ugv_path_xy"], (-1, 2)), z.ugv_path_xy, atol=1e-3) for r, z in zip(rep, sel.zones, strict=True))
     bad = [r for r in rep if not r["reachable"]]
@@ -231,7 +232,7 @@ def test_zone_safety_metrics():
     xc, yc = (np.arange(120) + 0.5) * 0.25, (np.arange(80) + 0.5) * 0.25
     T[np.hypot(xc[None, :] - 13.0, yc[:, None] - 10.0) < 4.0] = 0.5
     tmap = make_map(T)
-    sel = select_zones(tmap, np.array([13.0, 10.0, 0.0]), ZoneConfig())
+    sel = select_zones(tmap, np.array([13.0, 10.0, 0.0]), ZoneConfig(entrance_approach_m=1.0))
     z = sel.selected
     trav = np.ones(tmap.shape, dtype=bool)
     m = zone_safety_metrics(sel, _truth_from(tmap, trav.copy()))
@@ -242,7 +243,8 @@ def test_zone_safety_metrics():
     t2 = trav.copy()
     t2[i, j] = False
     assert zone_safety_metrics(sel, _truth_from(tmap, t2))["zone_safe"] is False
-    # A hazard on the middle of the path makes it unreachable; one at the entrance does not.
+    # A hazard on the middle of the path makes it unreachable, and so does one at its end: the path
+    # ends on the ground the UGV must stand on (its goal near the entrance).
     path = z.ugv_path_xy
     assert len(path) > 8
     s = np.concatenate([[0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
@@ -252,7 +254,8 @@ def test_zone_safety_metrics():
     assert zone_safety_metrics(sel, _truth_from(tmap, t3))["zone_reachable"] is False
     t4 = trav.copy()
     t4[tmap.cell_of(path[-1])] = False
-    assert zone_safety_metrics(sel, _truth_from(tmap, t4))["zone_reachable"] is True
+    assert zone_safety_metrics(sel, _truth_from(tmap, t4))["zone_reachable"] is False
+    assert zone_safety_metrics(sel, _truth_from(tmap, trav))["zone_reachable"] is True
     none = rank_zones(uniform(t=0.4), np.array([10.0, 10.0, 0.0]), ZoneConfig())
     assert zone_safety_metrics(none, _truth_from(tmap, trav)) == {
         "zone_safe": None, "zone_reachable": None, "zone_entrance_dist_m": None}
