@@ -2,8 +2,9 @@
 
 One minimum-cost search (SciPy's Dijkstra on the 8-connected grid, each step costing its length
 times the mean of its two cells' costs) runs *from the entrance outwards*, so every zone's path is
-a cheap traceback of the same cost field and every zone's UGV route length is known at once.  Cell cost is ``1 + t_weight (1 - T)`` per metre (it rises as T
-falls); a cell is impassable when unknown, below ``ugv_min_T``, steeper than ``ugv_max_slope_deg``
+a cheap traceback of the same cost field and every zone's UGV route length is known at once.
+Cell cost is ``1 + t_weight (1 - T)`` per metre (it rises as T falls); a cell is impassable when
+unknown, below ``ugv_min_T``, steeper than ``ugv_max_slope_deg``
 (or of undefined slope), an obstacle (clearance 0), or within the UGV half-width of any such cell
 (obstacles are inflated by ``ugv_half_width_m + res/2``, the half cell covering the blocked cell's
 extent).  The entrance itself lies in an obstacle (class 10, opening) and is often lined with riprap or a

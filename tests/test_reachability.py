@@ -7,6 +7,7 @@ import pytest
 from zonemaps import make_map
 
 from perception.config import ZoneConfig
+from perception.errors import NoSafeZone
 from planner.reachability import (
     blocked_cells,
     build_reachability,
@@ -16,7 +17,7 @@ from planner.reachability import (
     smooth_path,
     turn_radii_m,
 )
-from planner.zones import rank_zones
+from planner.zones import rank_zones, select_zones
 
 RES = 0.25
 
@@ -204,3 +205,61 @@ def test_picking_continues_past_top_k_until_a_reachable_zone():
     assert not sel.zones[0].reachable and sel.zones[0].xyz[0] > 16.0
     assert sel.selected is sel.zones[1] and sel.selected.reachable and sel.selected.rank == 2
     assert sel.zones[0].J >= sel.zones[1].J
+
+
+def riprap_map():
+    """A 1 m culvert mouth (class 10) ringed by riprap (rock, class 5) out to 3 m from its centre, on soil."""
+    T = np.full((80, 80), 0.9)
+    cls = np.full((80, 80), 2)
+    xc = (np.arange(80) + 0.5) * RES
+    r = np.hypot(xc[None, :] - 10.0, xc[:, None] - 10.0)
+    cls[r < 3.0] = 5
+    cls[r < 0.5] = 10
+    T[r < 3.0] = 0.0
+    return make_map(T, cls)
+
+
+def test_riprap_mouth_is_approached_within_the_approach_distance():
+    tmap = riprap_map()
+    target = np.array([10.0, 10.0, 0.0])
+    sel = select_zones(tmap, target, ZoneConfig())  # entrance_approach_m 5 m by default
+    z = sel.selected
+    assert z is not None and z.reachable, sel.reason
+    assert sel.entrance_approach_m == 5.0
+    # The path ends on the first passable ring: riprap to 3 m from the centre (2.5 m from the
+    # mouth's edge), plus the 0.3 m half-width and half a cell of inflation.
+    end = z.ugv_path_xy[-1]
+    gap = entrance_distance_m(tmap, target[:2])[cell(*end)]
+    assert 2.5 + 0.3 < gap < 2.5 + 0.3 + 0.6 and z.approach_m == pytest.approx(gap)
+    assert tmap.T[cell(*end)] > 0.5
+
+
+def test_nearest_goal_is_preferred():
+    # Passable ground right at the mouth (south side) and 4 m out (north): a zone to the east drives
+    # round to the near side, since the detour is short and each metre of gap left counts
+    # APPROACH_COST_PER_M times a metre of ideal ground; a zone far north stops at the rock's edge.
+    T = np.full((80, 80), 0.9)
+    cls = np.full((80, 80), 2)
+    xc = (np.arange(80) + 0.5) * RES
+    r = np.hypot(xc[None, :] - 10.0, xc[:, None] - 10.0)
+    north = xc[:, None] > 10.0
+    cls[(r < 4.0) & north] = 5
+    cls[r < 0.5] = 10
+    T[cls != 2] = 0.0
+    tmap = make_map(T, cls)
+    reach = build_reachability(tmap, np.array([10.0, 10.0, 0.0]), ZoneConfig())
+    p = reach.path_from(*cell(10.0, 5.5))  # south of the mouth
+    assert p.reachable and p.approach_m < 1.2
+    q = reach.path_from(*cell(14.6, 9.0))  # east, just south of the rock half-disc
+    assert q.reachable and q.approach_m < 1.2, q.approach_m
+    f = reach.path_from(*cell(10.0, 18.0))  # far north: going round costs more than the gap saved
+    assert f.reachable and 3.5 + 0.3 < f.approach_m < 3.5 + 0.3 + 0.6, f.approach_m
+    # Route length in J covers the drive and the gap left.
+    rows, cols = np.array([cell(14.6, 9.0)[0]]), np.array([cell(14.6, 9.0)[1]])
+    assert reach.route_length_m(rows, cols)[0] == pytest.approx(q.length_m + q.approach_m, rel=0.1)
+
+
+def test_no_ground_within_the_approach_distance_names_the_distance_found():
+    tmap = riprap_map()
+    with pytest.raises(NoSafeZone, match=r"entrance_approach_m 2\.00 m .*nearest 2\.9\d m"):
+        select_zones(tmap, np.array([10.0, 10.0, 0.0]), ZoneConfig(entrance_approach_m=2.0))
