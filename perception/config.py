@@ -188,6 +188,10 @@ class PlannerConfig(_Section):
     max_thrust_g: Annotated[float, Field(gt=1)] = Field(1.6, description="upper thrust bound (multiples of g)")
     hover_height_m: Pos = Field(5.0, description="hover height above the zone's terrain (m)")
     min_clearance_m: Pos = Field(3.0, description="altitude floor above the terrain under the path (m)")
+    unknown_clearance_m: Pos = Field(10.0, description="altitude floor above the highest known terrain "
+                                                       "where the path crosses unknown cells (m)")
+    time_weight: NonNeg = Field(0.2, description="w_time: cost of each metre still to go per second, against "
+                                                 "(m/s²)²·s of effort; 0 = minimum effort, fixed arrival time")
     geofence_radius_m: Pos = Field(300.0, description="horizontal geofence about the origin (m)")
     ddto_epsilon: NonNeg = Field(0.2, description="ε_j: each branch may cost at most (1+ε) its own optimum")
     solver: Literal["ipopt", "osqp"] = Field("ipopt", description="NLP solver (CasADi plugin)")

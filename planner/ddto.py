@@ -5,8 +5,10 @@ zone's own optimum J*_j (one solve: the slots are uncoupled).  Then, in rank ord
 first, the deferral index τ_i — the number of ZOH intervals over which the remaining zones share
 identical controls — is maximised by bisection, each candidate τ tested by a convex minimax solve
 ``min t s.t. J_j ≤ t (J*_j + δ)``: τ is feasible iff t ≤ 1+ε.  A final solve minimises Σ J_j/J*_j
-under ``J_j ≤ (1+ε)(J*_j + δ)`` with the found τ's.  The cost J is the squared commanded
-acceleration (see :mod:`planner.trajectory_problem`).  Trajectories are in world ENU, time relative
+under ``J_j ≤ (1+ε)(J*_j + δ)`` with the found τ's.  The cost J is time plus effort: the squared
+commanded acceleration plus ``time_weight`` times the distance still to go, both integrated over
+the horizon (see :mod:`planner.trajectory_problem`), so branches head for their zones instead of
+spending the whole horizon.  Trajectories are in world ENU, time relative
 to the plan's start (s).
 """
 
@@ -44,7 +46,8 @@ class DDTOPlan:
     held over each interval (last row 0).  ``deferral_knots[i]``: intervals over which zone i's
     controls equal those of the zones still undecided when it branches off (its branch point);
     ``trunk_knots`` τ = min of them: the intervals shared by all branches (N for a single zone).
-    ``costs``/``optimal_costs`` are J and J* in (m/s²)²·s; ``independent_cost`` = Σ J* (K separate plans).
+    ``costs``/``optimal_costs`` are J and J* (time plus effort); ``independent_cost`` = Σ J* (K
+    separate plans).  ``time_weight`` is the w_time the plan was solved with (0 after a fallback).
     """
 
     zones: tuple[Zone, ...]
@@ -58,6 +61,7 @@ class DDTOPlan:
     wall_s: float
     dropped: tuple[tuple[Zone, str], ...] = ()
     contingency: str = ""
+    time_weight: float = 0.0
 
     @property
     def independent_cost(self) -> float:
@@ -100,6 +104,7 @@ class DDTOPlanner:
         self.single = TrajectoryProblem(1, cfg.N, cfg.dt_s, self.settings)
         self.multi = self.single if k_max == 1 else TrajectoryProblem(k_max, cfg.N, cfg.dt_s, self.settings)
         self._diag: TrajectoryProblem | None = None
+        self._w = cfg.time_weight  # w_time of the plan being solved
 
     # -- helpers --------------------------------------------------------------------------
     def _targets(self, pos: np.ndarray, vel: np.ndarray, zones: list[Zone], terrain: TerrainModel,
@@ -137,13 +142,24 @@ class DDTOPlanner:
         return np.stack([terrain.knot_floor(p) for p in paths]) + self.cfg.min_clearance_m
 
     def _straight(self, pos: np.ndarray, hover: np.ndarray) -> np.ndarray:
-        s = np.linspace(0.0, 1.0, self.cfg.N + 1)[None, :, None]
-        return pos[None, None, :] + s * (hover[:, None, :] - pos[None, None, :])
+        """Straight paths (K, N+1, 3) to each hover point (K, 3), timed as the cost will fly them: over
+        the whole horizon for minimum effort, else at half the speed limits, then holding (so the
+        first altitude floors sit at the knots where the solve will actually be)."""
+        N, dt = self.cfg.N, self.cfg.dt_s
+        s = np.linspace(0.0, 1.0, N + 1)[None, :]
+        if self._w > 0:
+            d = hover - pos[None, :]
+            vz = np.where(d[:, 2] < 0, self.limits.max_descent_m_s, self.limits.max_ascent_m_s)
+            t_arr = np.maximum(np.hypot(d[:, 0], d[:, 1]) / self.limits.max_speed_h_m_s, np.abs(d[:, 2]) / vz)
+            t_arr = np.clip(2.0 * t_arr + 2.0 * dt, dt, N * dt)
+            s = np.clip(np.arange(N + 1)[None, :] * dt / t_arr[:, None], 0.0, 1.0)
+        return pos[None, None, :] + s[..., None] * (hover[:, None, :] - pos[None, None, :])
 
     def _solve(self, prob: TrajectoryProblem, x0: np.ndarray, hover: np.ndarray, floors: np.ndarray,
                terrain: TerrainModel, active: np.ndarray, stats: list[SolveStats],
                **kw: Any) -> tuple[ProblemSolution, np.ndarray]:
         """Solve, then raise floors to the terrain under the solved path until it clears (≤5 rounds)."""
+        kw.setdefault("time_weight", self._w)
         sol = prob.solve(x0, hover, floors, self.limits, active=active, **kw)
         stats.append(sol.stats)
         for _ in range(_FLOOR_ROUNDS):
@@ -186,7 +202,7 @@ class DDTOPlanner:
         floors = self._floors(terrain, self._straight(x0[:3], hover[None]))
         for name, lim, no_floor in trials:
             fl = np.full_like(floors, -np.inf) if no_floor else floors
-            sol = self._diag.solve(x0, hover[None], fl, lim, warm=False)
+            sol = self._diag.solve(x0, hover[None], fl, lim, warm=False, time_weight=self._w)
             if sol.stats.success:
                 return LimitInfeasible(name, f"no trajectory to hover point {np.round(hover, 2).tolist()} within "
                                        f"{self.horizon_s:.1f} s under the {name.replace('_', ' ')} limit "
@@ -204,6 +220,30 @@ class DDTOPlanner:
 
     def _plan(self, zones: list[Zone], pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray, terrain: Any,
               k: int) -> DDTOPlan:
+        """Time plus effort first; if that fails, minimum effort over the fixed horizon.
+
+        The altitude floors are per knot (raised from the terrain under the last solved path), so a
+        direct flight that meets a hill early can pin a floor the vehicle cannot climb to in time;
+        the slower minimum-effort flight, whose timing the floors were built for, still clears it.
+        """
+        weights = (self.cfg.time_weight, 0.0) if self.cfg.time_weight > 0 else (0.0,)
+        t_start = time.perf_counter()
+        for i, w in enumerate(weights):
+            self._w = w
+            try:
+                plan = self._plan_weighted(zones, pos_enu_m, vel_enu_m_s, terrain, k)
+            except LimitInfeasible as exc:
+                if i == len(weights) - 1:
+                    raise
+                log.info("time-plus-effort plan failed (%s); falling back to minimum effort", exc)
+                continue
+            finally:
+                self._w = self.cfg.time_weight
+            return replace(plan, time_weight=w, wall_s=time.perf_counter() - t_start)
+        raise AssertionError("unreachable")  # the loop returns or raises
+
+    def _plan_weighted(self, zones: list[Zone], pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray, terrain: Any,
+                       k: int) -> DDTOPlan:
         t_start = time.perf_counter()
         pos = np.asarray(pos_enu_m, dtype=np.float64).reshape(3)
         vel = np.asarray(vel_enu_m_s, dtype=np.float64).reshape(3)
@@ -211,7 +251,7 @@ class DDTOPlanner:
             raise InputError(f"vehicle state must be finite, got pos={pos} vel={vel}")
         if not zones:
             raise InputError("no zone to plan to")
-        terr = as_terrain(terrain)
+        terr = as_terrain(terrain, unknown_margin_m=self.cfg.unknown_clearance_m - self.cfg.min_clearance_m)
         tg = self._targets(pos, vel, zones, terr, k)
         x0 = np.r_[pos, vel]
         stats: list[SolveStats] = []

@@ -2,8 +2,9 @@
 
 Accepts a :class:`perception.types.TraversabilityMap`-like object (``x0, y0, res, height,
 known``; rows along +y, cols along +x) or a callable ``h(xy (..., 2)) -> (...)`` in metres.
-Unknown cells and points off the grid read as the highest known terrain, so the floor is never
-lower than what the map can vouch for.
+Unknown cells and points off the grid read as the highest known terrain plus ``unknown_margin_m``
+(the planner passes ``unknown_clearance_m - min_clearance_m``), so unknown ground — which may hide
+trees or masts — is overflown only at a safe altitude above anything the map has seen.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ class TerrainModel:
         return out
 
 
-def _grid_fn(grid: Any) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
+def _grid_fn(grid: Any, unknown_margin_m: float = 0.0) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
     height = np.asarray(grid.height, dtype=np.float64)
     known = np.asarray(grid.known, dtype=bool) & np.isfinite(height)
     if height.ndim != 2 or known.shape != height.shape:
@@ -61,7 +62,7 @@ def _grid_fn(grid: Any) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
     res, x0, y0 = float(grid.res), float(grid.x0), float(grid.y0)
     if not res > 0:
         raise InputError(f"terrain grid resolution must be positive, got {res}")
-    top = float(height[known].max())
+    top = float(height[known].max()) + max(0.0, float(unknown_margin_m))
     filled = np.where(known, height, top)
     rows, cols = height.shape
 
@@ -74,12 +75,13 @@ def _grid_fn(grid: Any) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
     return fn, 0.5 * res
 
 
-def as_terrain(terrain: Any, sample_spacing_m: float = 0.5) -> TerrainModel:
-    """A :class:`TerrainModel` from a map-like grid, a callable, a float (flat) or a TerrainModel."""
+def as_terrain(terrain: Any, sample_spacing_m: float = 0.5, unknown_margin_m: float = 0.0) -> TerrainModel:
+    """A :class:`TerrainModel` from a map-like grid, a callable, a float (flat) or a TerrainModel;
+    a grid's unknown cells read ``unknown_margin_m`` above its highest known terrain."""
     if isinstance(terrain, TerrainModel):
         return terrain
     if all(hasattr(terrain, a) for a in ("x0", "y0", "res", "height", "known")):
-        fn, spacing = _grid_fn(terrain)
+        fn, spacing = _grid_fn(terrain, unknown_margin_m)
         return TerrainModel(fn, spacing)
     if callable(terrain):
         return TerrainModel(terrain, sample_spacing_m)

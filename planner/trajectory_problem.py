@@ -8,12 +8,18 @@ and objective weights (as NLP parameters ``p``), the active-slot mask and the tr
 (as constraint bounds).  Solves warm-start from the previous primal/dual solution and return the
 solver's statistics.
 
-Cost of slot j: ``J_j = Δt Σ_k ||u_jk||²`` — the **square** of the commanded acceleration
-(thrust per unit mass minus gravity) integrated over the horizon, in (m/s²)²·s.  Gravity is left
-out so that ``ε`` in ``J ≤ (1+ε) J*`` compares manoeuvring effort, not the (constant) hover load.
+Cost of slot j, time plus effort: ``J_j = Δt Σ_k ||u_jk||² + w_time Δt Σ_k d_jk`` — the **square**
+of the commanded acceleration (thrust per unit mass minus gravity) integrated over the horizon, in
+(m/s²)²·s, plus ``w_time`` times the distance still to go, ``d_jk = ||p_jk - p_jN||`` (smoothed as
+``sqrt(d² + δ²) - δ``), integrated over time, in m·s.  The second term is what makes the horizon
+free in effect: every second spent away from the hover point costs, so the vehicle heads straight
+for it, arrives as early as the speed/thrust limits and the effort weight allow, and holds there
+for the rest of the N·Δt knots (``w_time = 0`` is the old minimum-effort, fixed-arrival-time
+problem, which swings wide to use the whole horizon).  Gravity is left out so that ``ε`` in
+``J ≤ (1+ε) J*`` compares manoeuvring, not the (constant) hover load.
 Thrust per mass ``T = u + g e_z`` obeys: ``T_z ≥ T_min`` (the convex form of the lower bound,
 which implies ``||T|| ≥ T_min``), ``||T|| ≤ T_max``, ``||T_xy|| ≤ tan(θ) T_z`` (tilt cone).
-The problem is convex, so IPOPT's answer is the global optimum.
+Both terms are convex, so the problem stays convex and IPOPT's answer is the global optimum.
 """
 
 from __future__ import annotations
@@ -29,9 +35,12 @@ from perception.config import PlannerConfig
 from perception.errors import InputError
 from planner.dynamics import GRAVITY_M_S2, zoh
 
-__all__ = ["Limits", "SolverSettings", "SolveStats", "ProblemSolution", "TrajectoryProblem"]
+__all__ = ["Limits", "SolverSettings", "SolveStats", "ProblemSolution", "TrajectoryProblem", "DIST_SMOOTH_M"]
 
 _INF = np.inf
+
+#: δ (m) smoothing the distance-to-go at the hover point, where ``||·||`` is not differentiable.
+DIST_SMOOTH_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -109,8 +118,8 @@ class TrajectoryProblem:
         nx_slot = 6 * (N + 1) + 3 * N
         self.nx = K * nx_slot + 1
         w = ca.SX.sym("w", self.nx)
-        p = ca.SX.sym("p", 2 + 2 * K)          # [tan_tilt, w_t, jref(K), weight(K)]
-        tan_tilt, w_t, jref, weight = p[0], p[1], p[2:2 + K], p[2 + K:]
+        p = ca.SX.sym("p", 3 + 2 * K)          # [tan_tilt, w_t, w_time, jref(K), weight(K)]
+        tan_tilt, w_t, w_time, jref, weight = p[0], p[1], p[2], p[3:3 + K], p[3 + K:]
         t_var = w[-1]
         Xs, Us, costs = [], [], []
         for j in range(K):
@@ -132,7 +141,9 @@ class TrajectoryProblem:
             add("tilt", j, ca.sqrt(T[0, :] ** 2 + T[1, :] ** 2 + 1e-10) - tan_tilt * T[2, :])
             add("speed_h", j, X[3, 1:N] ** 2 + X[4, 1:N] ** 2)
             add("geofence", j, X[0, 1:N] ** 2 + X[1, 1:N] ** 2)
-            J = self.dt_s * ca.sumsqr(U)
+            togo = X[:3, 1:] - ca.repmat(X[:3, N], 1, N)
+            dist = ca.sqrt(ca.sum1(togo**2) + DIST_SMOOTH_M**2) - DIST_SMOOTH_M
+            J = self.dt_s * ca.sumsqr(U) + w_time * self.dt_s * ca.sum2(dist)
             costs.append(J)
             add("cost", j, J - t_var * jref[j])
         for j in range(K - 1):
@@ -147,7 +158,7 @@ class TrajectoryProblem:
             r += n
         self.ng = r
         self._nx_slot = nx_slot
-        self._cost_fn = ca.Function("costs", [w], [ca.vertcat(*costs)])
+        self._cost_fn = ca.Function("costs", [w, p], [ca.vertcat(*costs)])
         s = self.settings
         base: dict[str, Any] = {  # casadi's option type is a private alias in its stub
             "ipopt.max_iter": s.max_iter, "ipopt.tol": s.tol, "ipopt.print_level": s.print_level,
@@ -192,7 +203,8 @@ class TrajectoryProblem:
     def solve(self, x0: np.ndarray, targets: np.ndarray, floors: np.ndarray, limits: Limits, *,
               active: np.ndarray | None = None, share: np.ndarray | None = None,
               mode: Literal["sum", "minimax", "capped"] = "sum", jref: np.ndarray | None = None,
-              caps: np.ndarray | None = None, warm: bool | None = None) -> ProblemSolution:
+              caps: np.ndarray | None = None, warm: bool | None = None,
+              time_weight: float = 0.0) -> ProblemSolution:
         """Solve for all slots at once.
 
         ``x0`` (6,) current state; ``targets`` (K, 3) hover points; ``floors`` (K, N+1) lowest
@@ -200,7 +212,10 @@ class TrajectoryProblem:
         slot j and j+1 use identical controls at interval k where True.  ``mode``: ``sum``
         minimises Σ J_j; ``minimax`` minimises t with J_j ≤ t·jref_j; ``capped`` minimises
         Σ J_j/jref_j with J_j ≤ caps_j.  Inactive slots carry no coupling and a tiny weight.
+        ``time_weight`` is ``w_time`` of the cost (0: minimum effort over the fixed horizon).
         """
+        if not (np.isfinite(time_weight) and time_weight >= 0):
+            raise InputError(f"time_weight must be finite and >= 0, got {time_weight}")
         K, N = self.K, self.N
         x0 = np.asarray(x0, dtype=np.float64).reshape(6)
         targets = np.asarray(targets, dtype=np.float64).reshape(K, 3)
@@ -244,7 +259,7 @@ class TrajectoryProblem:
             weight = weight / np.maximum(jref, 1e-9)
         if mode == "minimax":
             weight = weight * 1e-3
-        p = np.concatenate([[limits.tan_tilt, 1.0 if mode == "minimax" else 0.0], jref, weight])
+        p = np.concatenate([[limits.tan_tilt, 1.0 if mode == "minimax" else 0.0, time_weight], jref, weight])
         use_warm = self.settings.warm_start if warm is None else warm
         args = dict(p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         if use_warm and self._last is not None:
@@ -269,7 +284,7 @@ class TrajectoryProblem:
                           "lam_g": np.asarray(res["lam_g"]).ravel()}
         X = np.stack([self._slot(w, j)[0] for j in range(K)])
         U = np.stack([self._slot(w, j)[1] for j in range(K)])
-        costs = np.asarray(self._cost_fn(w)).ravel()
+        costs = np.asarray(self._cost_fn(w, p)).ravel()
         return ProblemSolution(X=X.copy(), U=U.copy(), costs=costs, t_minimax=float(w[-1]), stats=stats)
 
     def _set(self, lbg: np.ndarray, ubg: np.ndarray, kind: str, j: int, lo: float, hi: float) -> None:

@@ -3,6 +3,9 @@
 The exact ZOH path (world ENU, m) is sampled densely and decimated with Ramer–Douglas–Peucker, so
 every sample of the optimised path lies within ``tolerance_m`` of the piecewise-linear waypoint
 path.  Each waypoint's speed is the mean speed of the optimised path over the leg leading to it.
+A time-plus-effort trajectory arrives early and holds at the hover point for the rest of its
+horizon; that hold (the samples after which the path stays within ``tolerance_m`` of its end) is
+cut before decimation, so the last leg keeps the speed of the approach, not of the wait.
 """
 
 from __future__ import annotations
@@ -13,7 +16,13 @@ from perception.errors import InputError
 from perception.types import Trajectory, Waypoint
 from planner.dynamics import sample_zoh
 
-__all__ = ["rdp_indices", "point_segment_distance", "trajectory_waypoints"]
+__all__ = ["rdp_indices", "point_segment_distance", "settle_index", "trajectory_waypoints"]
+
+
+def settle_index(pos: np.ndarray, tolerance_m: float) -> int:
+    """First index of ``pos`` (M, D) from which every sample stays within ``tolerance_m`` of the last."""
+    far = np.linalg.norm(np.asarray(pos, dtype=np.float64) - pos[-1], axis=1) > tolerance_m
+    return int(np.flatnonzero(far)[-1] + 1) if far.any() else 0
 
 
 def point_segment_distance(pts: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -58,6 +67,9 @@ def trajectory_waypoints(traj: Trajectory, tolerance_m: float, hold_s: float = 0
     if len(traj.t) < 2:
         raise InputError(f"trajectory needs at least 2 samples, got {len(traj.t)}")
     t, p, _ = sample_zoh(traj.t, traj.pos, traj.vel, traj.acc, substeps)
+    k = max(1, settle_index(p, tolerance_m))
+    if k < len(t) - 1:  # cut the hold: the last leg ends where the path settles, not at the horizon
+        t, p = np.r_[t[:k], t[k]], np.vstack([p[:k], p[-1:]])
     idx = rdp_indices(p, tolerance_m)
     arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
     out = []
