@@ -3,6 +3,12 @@
 Run: ``python benchmarks/bench_planner.py``.  Prints wall times (median / p95 over repeats), IPOPT
 iterations, the DDTO deferral indices and its total cost against K independent single-target plans
 (Σ J*, the baseline).  Targets on 2 cores: warm single ≤ 50 ms, whole DDTO stack K=3 ≤ 1 s.
+
+First it prints path directness: path length (the exact ZOH path, start → final hover point) over
+the straight-line distance, for the standard cases, with today's time-plus-effort cost against the
+fixed-horizon minimum-effort solution (``time_weight = 0``, the baseline) in the same run, plus the
+arrival time (the path stays within 0.5 m of the hover point from then on).  Target ≤ 1.3 in the
+normal case (a DDTO plan to 3 zones from the end of a survey leg).
 """
 
 from __future__ import annotations
@@ -15,9 +21,11 @@ import numpy as np
 from perception.config import PlannerConfig
 from perception.types import Zone
 from planner.ddto import DDTOPlanner
+from planner.dynamics import sample_zoh
 from planner.qp_problem import QPTrajectoryProblem
 from planner.terrain import as_terrain
 from planner.trajectory_problem import Limits, TrajectoryProblem
+from planner.waypoints import settle_index
 
 
 def _grid() -> SimpleNamespace:
@@ -35,6 +43,45 @@ def _zones(k: int) -> list[Zone]:
         xy = base + rng.uniform(-12, 12, 2)
         out.append(Zone(rank=r, xyz=np.r_[xy, 0.02 * xy[0]], T=0.9, J=0.9 - 0.05 * r, reachable=True))
     return out
+
+
+def _flat() -> SimpleNamespace:
+    h = np.zeros((400, 400))
+    return SimpleNamespace(x0=-100.0, y0=-100.0, res=0.5, height=h, known=np.ones_like(h, bool))
+
+
+def directness(traj, hover: np.ndarray) -> tuple[float, float]:
+    """``(path length / straight-line distance, arrival s)`` of a branch to ``hover`` (3,)."""
+    t, p, _ = sample_zoh(traj.t, traj.pos, traj.vel, traj.acc, 20)
+    length = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    return length / float(np.linalg.norm(hover - p[0])), float(t[settle_index(p, 0.5)])
+
+
+#: (name, terrain, start position, start velocity, zones): the standard cases.
+CASES = (
+    ("at rest, zone 25 m S", _flat, (0, 0, 20), (0, 0, 0), ((3, -25, 0),)),
+    ("leg 3 m/s N, zone 23 m S", _flat, (0, 0, 20), (0, 3, 0), ((0, -23, 0),)),
+    ("over 14 m hill, 85 m E", _grid, (0, 0, 30), (0, 0, 0), ((85, 20, 1.7),)),
+    ("normal: DDTO K=3, leg 3 m/s E", _flat, (0, 0, 20), (3, 0, 0), ((3, -25, 0), (-6, -20, 0), (8, -18, 0))),
+)
+
+
+def bench_directness() -> None:
+    print("path length / straight line (start -> hover point), arrival s: fixed horizon (w_time 0) vs "
+          f"time + effort (w_time {PlannerConfig().time_weight})")
+    for name, terrain, p0, v0, zs in CASES:
+        zones = [Zone(rank=i + 1, xyz=np.asarray(z, float), T=0.9, J=0.9, reachable=True) for i, z in enumerate(zs)]
+        cols = []
+        for w in (0.0, PlannerConfig().time_weight):
+            cfg = PlannerConfig(time_weight=w)
+            plan = DDTOPlanner(cfg, k_max=len(zones)).plan(np.asarray(p0, float), np.asarray(v0, float), zones,
+                                                           terrain())
+            d = [directness(b, z.xyz + [0, 0, cfg.hover_height_m]) for b, z in zip(plan.branches, plan.zones,
+                                                                                  strict=True)]
+            cols.append(" ".join(f"{r:.3f}@{a:4.1f}s" for r, a in d)
+                        + (f" (fell back to w {plan.time_weight})" if plan.time_weight != w else "")
+                        + f" {1e3 * plan.wall_s:5.0f} ms")
+        print(f"  {name:30s} fixed {cols[0]:40s} | direct {cols[1]}")
 
 
 def _ms(a: list[float]) -> str:
@@ -122,6 +169,7 @@ def bench_ddto(K: int, N: int = 35, reps: int = 8) -> None:
 
 
 if __name__ == "__main__":
+    bench_directness()
     bench_single()
     bench_ddto(3)
     bench_ddto(5)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from perception.config import PlannerConfig
-from perception.errors import PlanInfeasible
+from perception.errors import InputError, PlanInfeasible
 from perception.types import Zone
 from planner.ddto import COST_FLOOR, DDTOPlanner
 from planner.infeasible import LimitInfeasible
@@ -206,3 +206,73 @@ def test_limit_infeasible_survives_pickling():
 
     err = pickle.loads(pickle.dumps(LimitInfeasible("geofence", "zone 400 m from the origin")))
     assert isinstance(err, LimitInfeasible) and err.limit == "geofence" and "400 m" in str(err)
+
+
+def _directness(tr, hover):
+    from planner.dynamics import sample_zoh
+    from planner.waypoints import settle_index
+    t, p, _ = sample_zoh(tr.t, tr.pos, tr.vel, tr.acc, 20)
+    return np.linalg.norm(np.diff(p, axis=0), axis=1).sum() / np.linalg.norm(hover - p[0]), t[settle_index(p, 0.5)]
+
+
+def _flat_grid(known=None):
+    h = np.zeros((160, 160))
+    return SimpleNamespace(x0=-80.0, y0=-80.0, res=1.0, height=h,
+                           known=np.ones_like(h, bool) if known is None else known)
+
+
+def test_time_plus_effort_flies_direct_where_fixed_horizon_swings_wide():
+    # Leaving a survey leg at 3 m/s north with the zone 23 m south: minimum effort over the fixed
+    # horizon drifts on north and loops back; time plus effort turns round and heads straight in.
+    start, vel, zone = np.array([0.0, 0.0, 20.0]), np.array([0.0, 3.0, 0.0]), _zone(0, [0.0, -23.0, 0.0])
+    hover = zone.xyz + [0, 0, CFG.hover_height_m]
+    fixed_cfg = CFG.model_copy(update={"time_weight": 0.0})
+    fixed = DDTOPlanner(fixed_cfg, k_max=1).plan_single(start, vel, zone, _flat_grid())
+    direct = DDTOPlanner(CFG, k_max=1).plan_single(start, vel, zone, _flat_grid())
+    assert CFG.time_weight > 0 and direct.time_weight == CFG.time_weight and fixed.time_weight == 0.0
+    r_fixed, t_fixed = _directness(fixed.branches[0], hover)
+    r_direct, t_direct = _directness(direct.branches[0], hover)
+    assert r_fixed > 1.4 and fixed.branches[0].pos[:, 1].max() > 8.0   # the detour north
+    assert r_direct <= 1.3 and direct.branches[0].pos[:, 1].max() < 4.0
+    assert t_direct < 0.6 * t_fixed                                      # and it arrives much sooner
+    check_trajectory(direct.branches[0], CFG, lambda xy: np.zeros(xy.shape[:-1]), np.r_[start, vel], hover)
+
+
+def test_time_weight_is_a_parameter_of_the_built_problem():
+    prob = TrajectoryProblem(1, 15, 2.0)
+    lim = Limits.from_config(CFG)
+    x0 = np.r_[0.0, 0.0, 20.0, 0.0, 0.0, 0.0]
+    tg = np.array([[0.0, -25.0, 5.0]])
+    fl = np.full((1, 16), 3.0)
+    slow = prob.solve(x0, tg, fl, lim, warm=False, time_weight=0.0)
+    fast = prob.solve(x0, tg, fl, lim, warm=False, time_weight=0.2)
+    assert slow.stats.success and fast.stats.success
+    togo = np.linalg.norm(fast.X[0, :, :3] - tg[0], axis=1)
+    assert np.argmax(togo < 0.5) < np.argmax(np.linalg.norm(slow.X[0, :, :3] - tg[0], axis=1) < 0.5)
+    # J = effort + w_time * dt * sum(smoothed distance to go), recomputed outside the solver
+    d = togo[1:]
+    effort = 2.0 * np.sum(fast.U[0] ** 2)
+    assert fast.costs[0] == pytest.approx(effort + 0.2 * 2.0 * np.sum(np.sqrt(d**2 + 1.0) - 1.0), rel=1e-6)
+    with pytest.raises(InputError, match="time_weight"):
+        prob.solve(x0, tg, fl, lim, time_weight=-1.0)
+
+
+def test_unknown_terrain_is_overflown_at_the_safe_altitude():
+    known = np.ones((160, 160), bool)
+    known[:, 85:95] = False   # an unmapped strip x in [5, 15) m across the straight path
+    grid = _flat_grid(known)
+    zone = _zone(0, [30.0, 0.0, 0.0])
+    plan = DDTOPlanner(CFG, k_max=1).plan_single(np.array([0.0, 0.0, 20.0]), np.zeros(3), zone, grid)
+    tr = plan.branches[0]
+    from planner.dynamics import sample_zoh
+    _, p, _ = sample_zoh(tr.t, tr.pos, tr.vel, tr.acc, 20)
+    over = (p[:, 0] >= 5.0) & (p[:, 0] < 15.0)
+    assert over.any() and p[over, 2].min() >= CFG.unknown_clearance_m - 1e-3  # highest known terrain is 0
+    assert p[:, 2].min() < CFG.unknown_clearance_m - 2.0                       # lower over mapped ground
+
+
+def test_hill_met_early_falls_back_to_minimum_effort(planner, grid):
+    # From below the hilltop a direct flight meets the hill before it can climb; the per-knot floors
+    # then pin an unreachable altitude and the plan falls back to the fixed-horizon timing.
+    plan = planner.plan_single(np.array([0.0, 0.0, 10.0]), np.zeros(3), _zone(0, [60.0, 0.0, 0.0]), grid)
+    assert plan.time_weight == 0.0 and plan.stats[-1].success
