@@ -6,7 +6,7 @@ import pytest
 from perception.errors import InputError
 from perception.types import Trajectory
 from planner.dynamics import propagate, sample_zoh
-from planner.waypoints import point_segment_distance, rdp_indices, trajectory_waypoints
+from planner.waypoints import point_segment_distance, rdp_indices, settle_index, trajectory_waypoints
 
 
 def test_rdp_straight_line_keeps_ends_and_l_keeps_corner():
@@ -49,3 +49,18 @@ def test_final_descent_waypoint():
     assert wps[-1].speed_m_s == 1.5 and wps[-2].hold_s == 1.0
     with pytest.raises(InputError, match="descent"):
         trajectory_waypoints(traj, 0.5, descend_to_m=traj.pos[-1] + np.array([5.0, 0.0, -5.0]))
+
+
+def test_hold_after_arrival_is_cut_so_the_last_leg_keeps_its_speed():
+    # 10 s at 2 m/s east, then 20 s of hover at the end point: the last waypoint is reached at
+    # the approach speed, not at the 30 s-average speed of approach plus wait.
+    u = np.zeros((30, 3))
+    x = propagate(np.r_[0.0, 0.0, 10.0, 2.0, 0.0, 0.0], u, 1.0)
+    x[11:, :3] = x[10, :3]
+    x[10:, 3:] = 0.0
+    x[:10, :3] = np.array([0.0, 0.0, 10.0]) + np.outer(np.arange(10), [2.0, 0.0, 0.0])
+    tr = Trajectory(t=np.arange(31.0), pos=x[:, :3], vel=x[:, 3:], acc=np.zeros((31, 3)))
+    wps = trajectory_waypoints(tr, 0.5, hold_s=3.0, substeps=1)
+    assert np.allclose(wps[-1].pos_enu_m, [20.0, 0.0, 10.0]) and wps[-1].hold_s == 3.0
+    assert wps[-1].speed_m_s == pytest.approx(2.0, rel=0.1)
+    assert settle_index(tr.pos, 0.5) == 10
