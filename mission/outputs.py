@@ -20,6 +20,7 @@ import numpy as np
 
 from mission import exports
 from mission.report.figures import (
+    BranchMark,
     ZoneMark,
     ortho_figure,
     placeholder_figure,
@@ -81,6 +82,12 @@ def _zone_marks(report: dict[str, Any]) -> list[ZoneMark]:
                      reachable=bool(z["reachable"]), ugv_path_xy=np.asarray(z.get("ugv_path_xy") or np.zeros((0, 2)),
                                                                             float).reshape(-1, 2),
                      selected=z["rank"] == sel) for z in report.get("zones") or []]
+
+
+def _branch_marks(traj: dict[str, Any]) -> list[BranchMark]:
+    return [BranchMark(rank=int(b["zone_rank"]), t=np.asarray(b["t"], float),
+                       pos=np.asarray(b["pos"], float).reshape(-1, 3), leaves_knot=int(b["leaves_knot"]),
+                       flown=bool(b.get("flown"))) for b in traj.get("branches") or []]
 
 
 def _frames_for_ortho(bundle: SurveyBundle, out: Path, max_frames: int = 60) -> tuple[list[np.ndarray], np.ndarray,
@@ -191,14 +198,17 @@ def write_outputs(
         traj = report.get("trajectory") or {}
         pos = np.asarray(traj.get("pos") or np.zeros((0, 3)), float).reshape(-1, 3)
         targets = report.get("targets") or []
+        branches = _branch_marks(traj)
+        approach = (report.get("zone_settings") or {}).get("entrance_approach_m")
         figs["zones"] = top_view_figure(
             tmap, _zone_marks(report), background_rgb=ortho_grid,
             target_xyz=np.asarray(targets[0]["xyz"], float) if targets else None, flight_xy=flight,
             trajectory_pos=pos if len(pos) else None, trunk_knots=traj.get("trunk_knots"),
-            footprint_radius_m=config.zones.footprint_radius_m)
+            footprint_radius_m=config.zones.footprint_radius_m, branches=branches,
+            approach_m=None if approach is None else float(approach))
         if len(pos) >= 2:
             figs["side_view"] = side_view_figure(tmap, np.asarray(traj["t"], float), pos,
-                                                 min_clearance_m=config.planner.min_clearance_m)
+                                                 min_clearance_m=config.planner.min_clearance_m, branches=branches)
     stage = report.get("stopped_after", "?")
     for name, (fname, _caption) in FIGURES.items():
         if name in figs:

@@ -15,9 +15,9 @@ import numpy as np
 
 from perception.config import Config
 from perception.errors import NoSafeZone
-from perception.types import MissionPlan, TraversabilityMap, Zone
+from perception.types import MissionPlan, Trajectory, TraversabilityMap, Zone
 from planner.ddto import DDTOPlan, DDTOPlanner
-from planner.waypoints import trajectory_waypoints
+from planner.waypoints import settle_index, trajectory_waypoints
 from planner.zones import ZoneSelection
 
 __all__ = ["LandingPlan", "plan_landing", "trajectory_report"]
@@ -35,8 +35,15 @@ class LandingPlan:
     report: dict[str, Any]
 
 
+def _arrival_s(traj: Trajectory, tol_m: float = 0.5) -> float:
+    """Time (s) from which the branch stays within ``tol_m`` of its hover point."""
+    return float(traj.t[settle_index(traj.pos, tol_m)])
+
+
 def trajectory_report(ddto: DDTOPlan, branch: int = 0) -> dict[str, Any]:
-    """JSON-ready trajectory summary: the flown branch sampled at the knots, the trunk, the stats."""
+    """JSON-ready trajectory summary: the flown branch sampled at the knots, the trunk, the stats, and
+    ``branches``: every branch (zone rank, knot times and positions, the knot where it leaves the
+    others, its arrival time) so the report can draw them and a rejection can switch to another."""
     b = ddto.branches[branch]
     return {
         "t": b.t.tolist(), "pos": b.pos.tolist(), "vel": b.vel.tolist(), "acc": b.acc.tolist(),
@@ -49,6 +56,11 @@ def trajectory_report(ddto: DDTOPlan, branch: int = 0) -> dict[str, Any]:
         "independent_cost": ddto.independent_cost,
         "dropped": [{"rank": z.rank, "reason": r} for z, r in ddto.dropped],
         "solves": ddto.n_solves, "wall_s": ddto.wall_s,
+        "time_weight": ddto.time_weight,
+        "arrival_s": _arrival_s(b),
+        "branches": [{"zone_rank": z.rank, "t": br.t.tolist(), "pos": br.pos.tolist(),
+                      "leaves_knot": int(k), "arrival_s": _arrival_s(br), "flown": i == branch}
+                     for i, (z, br, k) in enumerate(zip(ddto.zones, ddto.branches, ddto.deferral_knots, strict=True))],
         "solver_stats": [dataclasses.asdict(s) for s in ddto.stats],
     }
 

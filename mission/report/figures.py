@@ -18,6 +18,7 @@ from perception.types import TraversabilityMap
 
 __all__ = [
     "ZoneMark",
+    "BranchMark",
     "ortho_figure",
     "semantic_figure",
     "top_view_figure",
@@ -36,6 +37,8 @@ _SELECTED = (255, 230, 0)
 _TARGET = (255, 0, 255)
 _FLIGHT = (240, 240, 240)
 _TRAJ = (0, 200, 255)
+#: Colours of the branches not flown (DDTO alternatives), in rank order.
+_BRANCH_COLOURS = ((255, 150, 40), (200, 90, 255), (255, 90, 150), (150, 255, 120), (120, 160, 255))
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,26 @@ class ZoneMark:
     reachable: bool
     ugv_path_xy: np.ndarray
     selected: bool = False
+
+
+@dataclass(frozen=True)
+class BranchMark:
+    """One DDTO branch: the zone ``rank`` it serves, knot times ``t`` (M,) s and positions ``pos``
+    (M, 3) world ENU m, ``leaves_knot`` the knot where it leaves the branches still undecided (its
+    branch point), and whether it is the branch the mission flies."""
+
+    rank: int
+    t: np.ndarray
+    pos: np.ndarray
+    leaves_knot: int
+    flown: bool = False
+
+
+def _branch_colour(branches: Sequence[BranchMark], b: BranchMark) -> tuple[int, int, int]:
+    if b.flown:
+        return _TRAJ
+    others = [o.rank for o in sorted(branches, key=lambda o: o.rank) if not o.flown]
+    return _BRANCH_COLOURS[others.index(b.rank) % len(_BRANCH_COLOURS)]
 
 
 # ----------------------------------------------------------------- small drawing helpers
@@ -191,18 +214,24 @@ def top_view_figure(
     trajectory_pos: np.ndarray | None = None,
     trunk_knots: int | None = None,
     footprint_radius_m: float = 0.6,
+    branches: Sequence[BranchMark] = (),
+    approach_m: float | None = None,
     size_px: int = 800,
 ) -> np.ndarray:
     """Zones, UGV paths, survey flight track and landing trajectory over the map, north up.
 
     ``background_rgb`` (rows, cols, 3) on the map grid (e.g. the ortho mosaic; default T);
     ``flight_xy`` (N, 2) camera positions; ``trajectory_pos`` (M, 3) landing trajectory knots.
-    The view covers the map and everything drawn on it.
+    ``branches``: every DDTO branch, each with a diamond where it leaves the others (the flown one
+    drawn last, over ``trajectory_pos``).  ``approach_m``: the UGV approach circle about the
+    target, with each UGV path's last gap to the entrance dashed.  The view covers the map and
+    everything drawn on it.
     """
     rows, cols = tmap.shape
     xs = [tmap.x0, tmap.x0 + cols * tmap.res]
     ys = [tmap.y0, tmap.y0 + rows * tmap.res]
-    for arr in (flight_xy, None if trajectory_pos is None else np.asarray(trajectory_pos)[:, :2]):
+    for arr in (flight_xy, None if trajectory_pos is None else np.asarray(trajectory_pos)[:, :2],
+                *(np.asarray(b.pos)[:, :2] for b in branches)):
         if arr is not None and len(arr):
             a = np.asarray(arr, dtype=np.float64)
             xs += [float(a[:, 0].min()), float(a[:, 0].max())]
@@ -239,6 +268,16 @@ def top_view_figure(
             colour = _SELECTED if z.selected else (_REACHABLE if z.reachable else _UNREACHABLE)
             cv2.polylines(img, [cv.px(z.ugv_path_xy)], False, _BLACK, lw + 2, cv2.LINE_AA)
             cv2.polylines(img, [cv.px(z.ugv_path_xy)], False, colour, lw, cv2.LINE_AA)
+    t_xy = None if target_xyz is None else np.asarray(target_xyz, dtype=np.float64).reshape(-1)[:2]
+    if approach_m is not None and t_xy is not None and approach_m > 0:
+        c = tuple(int(v) for v in cv.px(t_xy)[0])
+        a_px = int(round(approach_m * px_per_m))
+        cv2.circle(img, c, a_px, _BLACK, lw + 1, cv2.LINE_AA)
+        cv2.circle(img, c, a_px, _TARGET, max(1, lw - 1), cv2.LINE_AA)
+        _text(img, f"UGV approach {approach_m:g} m", (c[0] - a_px, c[1] - a_px - 6), 0.45, _TARGET, 1, _BLACK)
+        for z in ordered:  # the last gap, from the UGV's goal to the entrance: dashed
+            if len(z.ugv_path_xy) >= 1 and z.reachable:
+                _dashed(img, cv.px(z.ugv_path_xy[-1])[0], cv.px(t_xy)[0], _TARGET, lw)
     placed: list[tuple[int, int, int, int]] = []
     for z in sorted(zones, key=lambda z: z.rank):
         c = tuple(int(v) for v in cv.px(z.xy)[0])
@@ -255,13 +294,36 @@ def top_view_figure(
         if trunk_knots is not None and 0 < trunk_knots < len(pts):
             tk = tuple(int(v) for v in pts[trunk_knots])
             cv2.drawMarker(img, tk, _WHITE, cv2.MARKER_DIAMOND, 14, lw, cv2.LINE_AA)
+    for b in sorted(branches, key=lambda b: (b.flown, -b.rank)):  # the flown branch on top
+        colour = _branch_colour(branches, b)
+        pts = cv.px(np.asarray(b.pos)[:, :2])
+        width = lw if b.flown else max(1, lw - 1)
+        cv2.polylines(img, [pts], False, _BLACK, width + 2, cv2.LINE_AA)
+        cv2.polylines(img, [pts], False, colour, width, cv2.LINE_AA)
+        if 0 < b.leaves_knot < len(pts):
+            k = tuple(int(v) for v in pts[b.leaves_knot])
+            cv2.drawMarker(img, k, _BLACK, cv2.MARKER_DIAMOND, 16, lw + 2, cv2.LINE_AA)
+            cv2.drawMarker(img, k, colour, cv2.MARKER_DIAMOND, 16, lw, cv2.LINE_AA)
+        _text(img, f"#{b.rank}", tuple(int(v) for v in pts[-1] + [6, -6]), 0.45, colour, 1, _BLACK)
     if target_xyz is not None:
         t = tuple(int(v) for v in cv.px(np.asarray(target_xyz, dtype=np.float64).reshape(-1)[:2])[0])
         cv2.drawMarker(img, t, _BLACK, cv2.MARKER_TILTED_CROSS, 22, lw + 2, cv2.LINE_AA)
         cv2.drawMarker(img, t, _TARGET, cv2.MARKER_TILTED_CROSS, 22, lw, cv2.LINE_AA)
     _scale_bar(img, px_per_m)
+    legend = _top_view_legend(trunk_knots is not None, branches, approach_m is not None)
     return _hstack([_titled(img, "Zones, UGV paths and trajectory (top view)",
-                            "background: ortho mosaic; grey: unknown"), _top_view_legend(trunk_knots is not None)])
+                            "background: ortho mosaic; grey: unknown"), legend])
+
+
+def _dashed(img: np.ndarray, a: np.ndarray, b: np.ndarray, colour: tuple[int, int, int], lw: int,
+            dash_px: int = 6) -> None:
+    """A dashed segment from pixel ``a`` to ``b`` (2,), drawn in place."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = max(1, int(np.linalg.norm(b - a) / dash_px))
+    for k in range(0, n, 2):
+        p = a + (b - a) * k / n
+        q = a + (b - a) * min(k + 1, n) / n
+        cv2.line(img, tuple(int(v) for v in p), tuple(int(v) for v in q), colour, lw, cv2.LINE_AA)
 
 
 def _place_label(img: np.ndarray, text: str, centre: tuple[int, int], radius: int,
@@ -284,13 +346,18 @@ def _place_label(img: np.ndarray, text: str, centre: tuple[int, int], radius: in
     _text(img, text, (x, y), 0.5, _WHITE, 1, _BLACK)
 
 
-def _top_view_legend(with_trunk: bool) -> np.ndarray:
+def _top_view_legend(with_trunk: bool, branches: Sequence[BranchMark] = (), with_approach: bool = False) -> np.ndarray:
     rows = [("line", _REACHABLE, "reachable zone + UGV path"), ("line", _UNREACHABLE, "unreachable zone"),
             ("ring", _SELECTED, "selected zone + its UGV path"), ("cross", _TARGET, "entrance (target)"),
             ("line", _TRAJ, "landing trajectory (knots)"), ("dots", _FLIGHT, "survey flight (frames)")]
+    if with_approach:
+        rows.append(("ring", _TARGET, "UGV approach distance"))
     if with_trunk:
         rows.append(("diamond", _WHITE, "end of shared trunk (DDTO)"))
-    img = np.full((40 + 26 * len(rows), 240, 3), 255, np.uint8)
+    for b in sorted(branches, key=lambda b: b.rank):
+        rows.append(("line", _branch_colour(branches, b),
+                     f"branch to #{b.rank}" + (" (flown)" if b.flown else "") + f", leaves knot {b.leaves_knot}"))
+    img = np.full((40 + 26 * len(rows), 270, 3), 255, np.uint8)
     for k, (kind, colour, label) in enumerate(rows):
         y = 44 + 26 * k
         box = np.array([[8, y - 14], [36, y + 6]])
@@ -362,13 +429,15 @@ def side_view_figure(
     pos: np.ndarray,
     *,
     min_clearance_m: float | None = None,
+    branches: Sequence[BranchMark] = (),
     size: tuple[int, int] = (900, 380),
 ) -> np.ndarray:
     """Altitude of the landing trajectory and the terrain under it, against along-track distance.
 
     ``t_s`` (N,) knot times; ``pos`` (N, 3) world ENU.  The trajectory is resampled to ~0.25 m
-    steps so the terrain profile shows what lies between knots.  Subtitle: duration and the
-    smallest height above terrain along the way.
+    steps so the terrain profile shows what lies between knots.  ``branches``: the DDTO branches
+    not flown are drawn against their own along-track distance, each with a diamond where it
+    leaves the others.  Subtitle: duration and the smallest height above terrain along the way.
     """
     pos = np.asarray(pos, dtype=np.float64)
     t_s = np.asarray(t_s, dtype=np.float64)
@@ -386,9 +455,16 @@ def side_view_figure(
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)
     ys = [p[:, 2].min(), p[:, 2].max()] + ([np.nanmin(ground), np.nanmax(ground)] if np.isfinite(ground).any() else [])
+    tracks = []
+    for b in branches:
+        bp = np.asarray(b.pos, dtype=np.float64)
+        sb = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(bp[:, :2], axis=0), axis=1))])
+        tracks.append((b, sb, bp))
+        ys += [float(bp[:, 2].min()), float(bp[:, 2].max())]
     y0, y1 = float(min(ys)), float(max(ys))
     span = max(y1 - y0, 2.0)
-    ax = _Axes(img, (60, 20, w - 20, h - 55), (0.0, max(total, 1.0)), (y0 - 0.1 * span, y1 + 0.12 * span))
+    x_max = max([s_knots[-1]] + [float(sb[-1]) for _, sb, _ in tracks] + [1.0])
+    ax = _Axes(img, (60, 20, w - 20, h - 55), (0.0, x_max), (y0 - 0.1 * span, y1 + 0.12 * span))
     ax.frame("along-track distance (m)", "altitude, world z (m)")
     known = np.isfinite(ground)
     if known.any():
@@ -404,15 +480,38 @@ def side_view_figure(
                 for q in range(0, len(floor) - 1, 6):
                     cv2.line(img, tuple(map(int, floor[q])), tuple(map(int, floor[min(q + 3, len(floor) - 1)])),
                              (255, 140, 0), 1, cv2.LINE_AA)
+    for b, sb, bp in tracks:
+        if b.flown:
+            continue
+        colour = _branch_colour(branches, b)
+        cv2.polylines(img, [ax.px(sb, bp[:, 2])], False, colour, 2, cv2.LINE_AA)
+        _text(img, f"#{b.rank}", tuple(int(v) for v in ax.px(sb[-1], bp[-1, 2]) + [4, -6]), 0.42, colour)
     cv2.polylines(img, [ax.px(s, p[:, 2])], False, (20, 90, 220), 2, cv2.LINE_AA)
     for sk, zk in zip(np.interp(t_s, t_fine, s), pos[:, 2], strict=True):
         cv2.circle(img, tuple(int(v) for v in ax.px(sk, zk)), 3, (20, 90, 220), -1, cv2.LINE_AA)
+    for b, sb, bp in tracks:  # branch points over every line
+        if 0 < b.leaves_knot < len(bp):
+            k = tuple(int(v) for v in ax.px(sb[b.leaves_knot], bp[b.leaves_knot, 2]))
+            cv2.drawMarker(img, k, _BLACK, cv2.MARKER_DIAMOND, 14, 3, cv2.LINE_AA)
+            cv2.drawMarker(img, k, _branch_colour(branches, b), cv2.MARKER_DIAMOND, 14, 1, cv2.LINE_AA)
     end = tuple(int(v) for v in ax.px(s[-1], p[-1, 2]))
     cv2.drawMarker(img, end, (220, 0, 120), cv2.MARKER_STAR, 18, 2, cv2.LINE_AA)
     # Legend (top right).
     lx, ly = w - 260, 34
-    cv2.rectangle(img, (lx - 8, ly - 16), (w - 26, ly + 62), _WHITE, -1)
-    cv2.rectangle(img, (lx - 8, ly - 16), (w - 26, ly + 62), (200, 200, 200), 1)
+    n_other = sum(not b.flown for b in branches)
+    bottom = ly + 62 + (18 * n_other + 18 if branches else 0)
+    cv2.rectangle(img, (lx - 8, ly - 16), (w - 26, bottom), _WHITE, -1)
+    cv2.rectangle(img, (lx - 8, ly - 16), (w - 26, bottom), (200, 200, 200), 1)
+    yy = ly + 58
+    for b in sorted(branches, key=lambda b: b.rank):
+        if b.flown:
+            continue
+        cv2.line(img, (lx, yy - 4), (lx + 24, yy - 4), _branch_colour(branches, b), 2)
+        _text(img, f"branch to #{b.rank} (not flown)", (lx + 32, yy), 0.42)
+        yy += 18
+    if branches:
+        cv2.drawMarker(img, (lx + 12, yy - 4), _BLACK, cv2.MARKER_DIAMOND, 12, 1)
+        _text(img, "leaves the other branches", (lx + 32, yy), 0.42)
     cv2.line(img, (lx, ly - 4), (lx + 24, ly - 4), (20, 90, 220), 2)
     _text(img, "trajectory altitude", (lx + 32, ly), 0.42)
     cv2.rectangle(img, (lx, ly + 10), (lx + 24, ly + 20), (196, 170, 130), -1)
