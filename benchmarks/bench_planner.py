@@ -63,6 +63,9 @@ CASES = (
     ("leg 3 m/s N, zone 23 m S", _flat, (0, 0, 20), (0, 3, 0), ((0, -23, 0),)),
     ("over 14 m hill, 85 m E", _grid, (0, 0, 30), (0, 0, 0), ((85, 20, 1.7),)),
     ("normal: DDTO K=3, leg 3 m/s E", _flat, (0, 0, 20), (3, 0, 0), ((3, -25, 0), (-6, -20, 0), (8, -18, 0))),
+    # as the culvert synth scene (seed 3) leaves its survey: close zones 2 m apart, 10 m behind
+    ("DDTO K=3 2 m apart, 3.3 m/s N", _flat, (3.2, 12.6, 19.8), (-0.6, 3.3, 0.4),
+     ((1.4, 2.4, 2.9), (1.4, 4.4, 3.0), (1.6, 0.4, 2.8))),
 )
 
 
@@ -81,7 +84,7 @@ def bench_directness() -> None:
             cols.append(" ".join(f"{r:.3f}@{a:4.1f}s" for r, a in d)
                         + (f" (fell back to w {plan.time_weight})" if plan.time_weight != w else "")
                         + f" {1e3 * plan.wall_s:5.0f} ms")
-        print(f"  {name:30s} fixed {cols[0]:40s} | direct {cols[1]}")
+        print(f"  {name:31s} fixed {cols[0]:44s} | direct {cols[1]}")
 
 
 def _ms(a: list[float]) -> str:
@@ -138,8 +141,10 @@ def bench_single(N: int = 30, reps: int = 30) -> None:
           f"max {100 * gap.max():+.3f} %")
 
 
-def bench_ddto(K: int, N: int = 35, reps: int = 8) -> None:
+def bench_ddto(K: int, N: int = 35, reps: int = 8, time_weight: float | None = None) -> None:
     cfg = PlannerConfig(N=N, dt_s=1.0)
+    if time_weight is not None:
+        cfg = cfg.model_copy(update={"time_weight": time_weight})
     terr = as_terrain(_grid())
     zones = _zones(K)
     t0 = time.perf_counter()
@@ -158,7 +163,7 @@ def bench_ddto(K: int, N: int = 35, reps: int = 8) -> None:
     for z in zones:
         planner.plan_single(np.array([0.0, 0.0, 30.0]), np.zeros(3), z, terr)
     t_ind = time.perf_counter() - t_ind
-    print(f"DDTO K={K} N={N} dt={cfg.dt_s}s eps={cfg.ddto_epsilon}: build {1e3 * build:.0f} ms; "
+    print(f"DDTO K={K} N={N} dt={cfg.dt_s}s eps={cfg.ddto_epsilon} w_time={cfg.time_weight}: build {1e3 * build:.0f} ms; "
           f"first (cold) {1e3 * walls[0]:.0f} ms; then {_ms(walls[1:])}; solves/plan {np.mean(solves):.1f}"
           + ("   (target <= 1 s)" if K == 3 else ""))
     print(f"  deferral (trunk) tau = {plan.trunk_knots} of {N} intervals = {plan.trunk_knots * cfg.dt_s:.0f} s; "
@@ -171,5 +176,6 @@ def bench_ddto(K: int, N: int = 35, reps: int = 8) -> None:
 if __name__ == "__main__":
     bench_directness()
     bench_single()
+    bench_ddto(3, time_weight=0.0)  # the fixed-horizon baseline
     bench_ddto(3)
     bench_ddto(5)
