@@ -163,7 +163,8 @@ def bench_ddto(K: int, N: int = 35, reps: int = 8, time_weight: float | None = N
     for z in zones:
         planner.plan_single(np.array([0.0, 0.0, 30.0]), np.zeros(3), z, terr)
     t_ind = time.perf_counter() - t_ind
-    print(f"DDTO K={K} N={N} dt={cfg.dt_s}s eps={cfg.ddto_epsilon} w_time={cfg.time_weight}: build {1e3 * build:.0f} ms; "
+    print(f"DDTO K={K} N={N} dt={cfg.dt_s}s eps={cfg.ddto_epsilon} w_time={cfg.time_weight}: "
+          f"build {1e3 * build:.0f} ms; "
           f"first (cold) {1e3 * walls[0]:.0f} ms; then {_ms(walls[1:])}; solves/plan {np.mean(solves):.1f}"
           + ("   (target <= 1 s)" if K == 3 else ""))
     print(f"  deferral (trunk) tau = {plan.trunk_knots} of {N} intervals = {plan.trunk_knots * cfg.dt_s:.0f} s; "
