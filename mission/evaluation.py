@@ -11,15 +11,25 @@ from pathlib import Path
 import numpy as np
 
 from perception.bundle import read_camera
+from perception.errors import InputError
 from perception.eval_depth import depth_metrics
 from perception.eval_segmentation import entrance_error_m, id_consistency, keyframe_ratio, mean_iou, region_ids
 from perception.eval_traversability import evaluate_traversability, seen_cells
 from perception.evaluate import METRIC_GROUPS, EvalInputs, MetricGroup, MetricValue, evaluate
-from perception.groundtruth import read_depth, read_label, read_poses_csv, read_scene, read_terrain
+from perception.groundtruth import (
+    read_depth,
+    read_label,
+    read_poses_csv,
+    read_scene,
+    read_terrain,
+    scene_entrance_xyz,
+)
 from perception.maps_io import load_maps_npz
 from planner.zone_metrics import zone_group
 
-__all__ = ["ALL_GROUPS", "evaluate_all", "depth_group", "segmentation_group", "traversability_group"]
+__all__ = [
+    "ALL_GROUPS", "evaluate_all", "depth_group", "entrance_group", "segmentation_group", "traversability_group",
+]
 
 
 def traversability_group(inputs: EvalInputs) -> dict[str, MetricValue]:
@@ -46,34 +56,53 @@ def depth_group(inputs: EvalInputs) -> dict[str, MetricValue]:
     return depth_metrics(depth, conf, truth)
 
 
+def entrance_group(inputs: EvalInputs) -> dict[str, MetricValue]:
+    """Entrance error of the report's first detected target against ``scene.json`` (either form)."""
+    scene = inputs.truth_dir / "scene.json"
+    targets = (inputs.report or {}).get("targets") or []
+    first = targets[0] if targets and isinstance(targets[0], dict) else {}
+    if not scene.is_file() or first.get("xyz") is None or first.get("method") in ("override", "survey hint"):
+        return {}
+    truth_xyz = scene_entrance_xyz(read_scene(scene), scene)
+    if truth_xyz is None:
+        return {}
+    return {"entrance_error_m": entrance_error_m(np.asarray(first["xyz"], dtype=np.float64), truth_xyz)}
+
+
 def segmentation_group(inputs: EvalInputs) -> dict[str, MetricValue]:
     """mIoU, temporal id consistency and keyframe ratio from ``OUT/segmentation.npz`` against the
-    true label images; entrance error of the report's first target against ``scene.json``."""
+    true label images of the frames that have one (others are left out, never a crash)."""
     out: dict[str, MetricValue] = {}
     gt = inputs.truth_dir
-    scene = gt / "scene.json"
-    targets = (inputs.report or {}).get("targets") or []
-    if scene.is_file() and targets and targets[0].get("method") not in ("override", "survey hint"):
-        truth_xyz = np.asarray(read_scene(scene)["entrance"]["xyz"], dtype=np.float64)
-        out["entrance_error_m"] = entrance_error_m(np.asarray(targets[0]["xyz"], dtype=np.float64), truth_xyz)
     seg_path = inputs.out_dir / "segmentation.npz"
     if not seg_path.is_file() or not (gt / "labels").is_dir():
         return out
     with np.load(seg_path) as seg:
         idx, classes, instances = seg["frame_indices"], seg["class_maps"], seg["instance_maps"]
         out["keyframe_ratio"] = keyframe_ratio(len(seg["keyframes"]), int(seg["n_frames"]))
+    have = np.array([(gt / "labels" / f"{int(i):06d}.png").is_file() for i in idx], dtype=bool)
+    if not have.any():
+        return out
+    idx, classes, instances = idx[have], classes[have], instances[have]
     labels = np.stack([read_label(gt / "labels" / f"{int(i):06d}.png") for i in idx])
+    if labels.shape != classes.shape:
+        raise InputError(f"{gt / 'labels'}: label images {labels.shape[1:]} vs segmentation {classes.shape[1:]}")
     out["miou"] = mean_iou(classes, labels)
-    depth_dir, camera = gt / "depth", gt.parent / "camera.json"
-    if depth_dir.is_dir() and camera.is_file() and (gt / "terrain.npz").is_file():
-        gt_idx, T_all = read_poses_csv(gt / "poses.csv")
-        pose_of = dict(zip(gt_idx.tolist(), T_all, strict=True))
-        T = np.stack([pose_of[int(i)] for i in idx])
-        depth = np.stack([read_depth(depth_dir / f"{int(i):06d}.npy") for i in idx])
-        K = np.repeat(read_camera(camera).K[None], len(idx), axis=0)
-        terrain = read_terrain(gt / "terrain.npz")
-        reg, cell = region_ids(labels, depth, K, T, terrain.class_id, terrain.x0, terrain.y0, terrain.res)
-        out["id_consistency"] = id_consistency(instances[:, ::4, ::4], reg, cell)
+    depth_dir, camera, poses = gt / "depth", gt.parent / "camera.json", gt / "poses.csv"
+    if not (depth_dir.is_dir() and camera.is_file() and poses.is_file() and (gt / "terrain.npz").is_file()):
+        return out
+    gt_idx, T_all = read_poses_csv(poses)
+    pose_of = dict(zip(gt_idx.tolist(), T_all, strict=True))
+    keep = [k for k, i in enumerate(idx) if int(i) in pose_of and (depth_dir / f"{int(i):06d}.npy").is_file()]
+    if not keep:
+        return out
+    idx, labels, instances = idx[keep], labels[keep], instances[keep]
+    T = np.stack([pose_of[int(i)] for i in idx])
+    depth = np.stack([read_depth(depth_dir / f"{int(i):06d}.npy") for i in idx])
+    K = np.repeat(read_camera(camera).K[None], len(idx), axis=0)
+    terrain = read_terrain(gt / "terrain.npz")
+    reg, cell = region_ids(labels, depth, K, T, terrain.class_id, terrain.x0, terrain.y0, terrain.res)
+    out["id_consistency"] = id_consistency(instances[:, ::4, ::4], reg, cell)
     return out
 
 
@@ -81,6 +110,7 @@ ALL_GROUPS: dict[str, MetricGroup] = {
     **METRIC_GROUPS,
     "depth": depth_group,
     "segmentation": segmentation_group,
+    "entrance": entrance_group,
     "traversability": traversability_group,
     "zones": zone_group,
 }

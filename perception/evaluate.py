@@ -26,6 +26,7 @@ Trajectory group (this module): ``OUT/poses.csv`` (metric ``T_wc``) against
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -58,6 +59,8 @@ __all__ = [
     "trajectory_group",
     "evaluate",
 ]
+
+_log = logging.getLogger("dropzone.evaluate")
 
 #: Every key ``dropzone evaluate`` writes, in DESIGN.md order.
 METRIC_KEYS: tuple[str, ...] = (
@@ -183,7 +186,11 @@ def _clean(key: str, value: Any) -> MetricValue:
 def evaluate(
     out_dir: str | Path, truth_dir: str | Path, groups: Mapping[str, MetricGroup] | None = None
 ) -> dict[str, MetricValue]:
-    """Every :data:`METRIC_KEYS` entry for ``out_dir`` against ``truth_dir`` (``None`` where unknown)."""
+    """Every :data:`METRIC_KEYS` entry for ``out_dir`` against ``truth_dir`` (``None`` where unknown).
+
+    A group whose files are unusable (an :class:`InputError`: a malformed truth or output file)
+    leaves its keys ``None`` with a warning; the other groups still report.  Missing folders raise.
+    """
     out_p, truth_p = Path(out_dir), Path(truth_dir)
     if not out_p.is_dir():
         raise InputError(f"{out_p}: output folder not found")
@@ -192,7 +199,12 @@ def evaluate(
     inputs = EvalInputs(out_p, truth_p)
     result: dict[str, MetricValue] = dict.fromkeys(METRIC_KEYS)
     for name, group in (METRIC_GROUPS if groups is None else groups).items():
-        for key, value in group(inputs).items():
+        try:
+            values = group(inputs)
+        except InputError as exc:  # truth it cannot use for this group: its keys stay null
+            _log.warning("evaluate: %s metrics left null: %s", name, exc)
+            continue
+        for key, value in values.items():
             if key not in result:
                 raise ValueError(f"metric group {name!r} returned unknown key {key!r} (not in METRIC_KEYS)")
             result[key] = _clean(key, value)

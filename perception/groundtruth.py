@@ -28,6 +28,7 @@ __all__ = [
     "read_depth",
     "read_label",
     "read_scene",
+    "scene_entrance_xyz",
 ]
 
 POSE_COLUMNS = ("index",) + tuple(f"T_wc_{r}{c}" for r in range(4) for c in range(4))
@@ -114,3 +115,22 @@ def read_scene(path: str | Path) -> dict[str, Any]:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise InputError(f"{path}: unreadable scene.json: {exc}") from exc
+
+
+def scene_entrance_xyz(doc: dict[str, Any], path: str | Path = "scene.json") -> np.ndarray | None:
+    """The true entrance (3,) world ENU m of a scene.json dict, or ``None`` when it names none.
+
+    DESIGN.md: ``entrance`` is ``{"xyz": [x, y, z], "kind": ...}`` or a bare ``[x, y, z]`` list
+    (truth from another generator); a present but malformed entrance is an :class:`InputError`.
+    """
+    ent = doc.get("entrance") if isinstance(doc, dict) else None
+    if ent is None:
+        return None
+    xyz = ent.get("xyz") if isinstance(ent, dict) else ent
+    try:
+        a = np.asarray(xyz, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: entrance {ent!r} is not [x, y, z] or {{'xyz': [x, y, z]}}") from None
+    if a.shape != (3,) or not np.isfinite(a).all():
+        raise InputError(f"{path}: entrance {ent!r} is not [x, y, z] or {{'xyz': [x, y, z]}}")
+    return a

@@ -13,7 +13,7 @@ no zone was selected (DESIGN.md: a metric a run cannot compute is null, never om
 
 from __future__ import annotations
 
-import json
+import logging
 from typing import Any
 
 import numpy as np
@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike
 from perception.config import ZoneConfig
 from perception.errors import InputError
 from perception.evaluate import EvalInputs
-from perception.groundtruth import TerrainTruth, read_terrain
+from perception.groundtruth import TerrainTruth, read_scene, read_terrain, scene_entrance_xyz
 from planner.reachability import OPENING_CLASS, opening_distance_m, resample_path
 from planner.zones import ZoneSelection
 
@@ -35,6 +35,7 @@ __all__ = [
     "zone_group",
 ]
 
+_log = logging.getLogger("dropzone.evaluate")
 _NONE: dict[str, Any] = {"zone_safe": None, "zone_reachable": None, "zone_entrance_dist_m": None}
 
 
@@ -152,7 +153,7 @@ def zone_group(inputs: EvalInputs) -> dict[str, Any]:
     scene = inputs.truth_dir / "scene.json"
     if scene.is_file():
         try:
-            entrance = np.asarray(json.loads(scene.read_text())["entrance"]["xyz"], dtype=np.float64)
-        except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise InputError(f"{scene}: no readable entrance.xyz: {exc}") from exc
+            entrance = scene_entrance_xyz(read_scene(scene), scene)  # None: the report's target stands in
+        except InputError as exc:  # the footprint can still be judged; the report's target stands in
+            _log.warning("zone metrics: %s", exc)
     return zone_metrics_from_report(inputs.report, read_terrain(terrain), entrance)

@@ -123,3 +123,66 @@ def test_cli_missing_truth_is_an_input_error(tmp_path, capsys):
     out, *_ = _write_case(tmp_path)
     assert main(["evaluate", str(out), "--truth", str(tmp_path / "missing")]) == 10
     assert "InputError" in capsys.readouterr().err
+
+
+def _write_truth_scene(tmp_path: Path, entrance) -> tuple[Path, Path]:
+    """A run with a detected target and a selected zone over a flat, all-traversable truth grid."""
+    from perception.groundtruth import TerrainTruth, write_terrain
+
+    out, truth, *_ = _write_case(tmp_path)
+    shape = (40, 40)
+    write_terrain(truth / "terrain.npz", TerrainTruth(
+        x0=-10.0, y0=-10.0, res=0.5, height=np.zeros(shape), class_id=np.ones(shape, np.uint8),
+        traversable=np.ones(shape, bool), extra={}))
+    write_json(truth / "scene.json", {"entrance": entrance, "seed": 3, "unknown_key": {"x": 1}})
+    report = json.loads((out / "report.json").read_text())
+    report.update(targets=[{"class": 10, "instance": 1, "xyz": [1.0, 2.0, 0.0], "confidence": 0.9,
+                            "method": "segmentation"}],
+                  zones=[{"rank": 0, "xyz": [4.0, 6.0, 0.0], "ugv_path_xy": [[4.0, 6.0], [1.0, 2.0]]}],
+                  selected_zone=0)
+    write_json(out / "report.json", report)
+    return out, truth
+
+
+@pytest.mark.parametrize("form", ["object", "list"])
+def test_entrance_both_forms(tmp_path, form, capsys):
+    from mission.evaluation import evaluate_all
+
+    xyz = [1.0, 2.0, 3.0]
+    out, truth = _write_truth_scene(tmp_path, {"xyz": xyz, "kind": "culvert"} if form == "object" else xyz)
+    m = evaluate_all(out, truth)
+    assert m["entrance_error_m"] == pytest.approx(3.0)  # target (1, 2, 0) vs truth (1, 2, 3)
+    assert m["zone_entrance_dist_m"] == pytest.approx(5.0)  # zone (4, 6) vs entrance (1, 2)
+    assert m["zone_safe"] is True and m["zone_reachable"] is True
+    assert main(["evaluate", str(out), "--truth", str(truth), "--json", str(tmp_path / "e.json")]) == 0
+    assert json.loads((tmp_path / "e.json").read_text())["entrance_error_m"] == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize("entrance", [None, "culvert", [1.0, 2.0], {"kind": "vent"}, {"xyz": [1, "a", 3]}])
+def test_partly_usable_truth_never_crashes(tmp_path, entrance):
+    """A missing or malformed entrance leaves only the entrance metric null; zones and trajectory still report."""
+    from mission.evaluation import evaluate_all
+
+    out, truth = _write_truth_scene(tmp_path, entrance)
+    if entrance is None:
+        write_json(truth / "scene.json", {"seed": 3})
+    (truth / "labels").mkdir()  # a labels folder without the frames' images
+    np.savez(out / "segmentation.npz", frame_indices=np.arange(3), class_maps=np.zeros((3, 4, 4), np.uint8),
+             instance_maps=np.zeros((3, 4, 4), np.int32), keyframes=np.arange(2), n_frames=np.int64(3))
+    m = evaluate_all(out, truth)
+    assert list(m) == list(ev.METRIC_KEYS)
+    assert m["entrance_error_m"] is None and m["miou"] is None
+    assert m["keyframe_ratio"] == pytest.approx(2 / 3)
+    assert m["zone_safe"] is True and m["ate_sim3_m"] is not None
+    # the zone's distance falls back to the report's target when the truth names no usable entrance
+    assert m["zone_entrance_dist_m"] == pytest.approx(5.0)
+
+
+def test_unreadable_truth_file_nulls_its_group_only(tmp_path):
+    from mission.evaluation import evaluate_all
+
+    out, truth = _write_truth_scene(tmp_path, [1.0, 2.0, 3.0])
+    (truth / "terrain.npz").write_bytes(b"not an npz")
+    m = evaluate_all(out, truth)
+    assert m["zone_safe"] is None and m["trav_geo_auc"] is None
+    assert m["entrance_error_m"] == pytest.approx(3.0) and m["ate_sim3_m"] is not None
