@@ -63,7 +63,16 @@ class ScaleConfig(_Section):
 
     strides: tuple[int, ...] = Field((1, 2, 4, 8), description="displacement strides η (frames)")
     robust: bool = Field(True, description="IRLS with a Cauchy weight instead of plain Umeyama")
-    robust_scale_m: Pos = Field(0.3, description="Cauchy kernel width for displacement residuals (m)")
+    robust_scale_m: Pos | None = Field(
+        None, description="Cauchy kernel width for displacement residuals (m); null: sized from the odometry noise")
+    kernel_noise_factor: Pos = Field(
+        2.0, description="automatic kernel width = this × the displacement residual the odometry noise explains")
+    min_inlier_ratio: Unit = Field(0.5, description="refuse the fit when fewer displacements are inliers")
+    min_inliers: Annotated[int, Field(ge=3)] = Field(12, description="refuse the fit with fewer inlier displacements")
+    max_residual_ratio: Pos = Field(
+        0.25, description="refuse when the inlier residual RMS exceeds this share of the displacement RMS")
+    max_gravity_check_deg: Pos = Field(
+        10.0, description="refuse when the fitted rotation tilts the reconstruction's gravity further (deg)")
     min_displacement_m: Pos = Field(2.0, description="total platform path needed for observable scale (m)")
     min_noise_ratio: Pos = Field(10.0, description="path length must exceed odometry noise by this factor")
     estimate_time_offset: bool = Field(False, description="estimate a constant odometry clock offset")

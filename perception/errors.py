@@ -11,6 +11,7 @@ __all__ = [
     "InputError",
     "ConfigError",
     "ScaleUnobservable",
+    "ScaleInconsistent",
     "ReconstructionFailed",
     "SegmentationFailed",
     "NoSafeZone",
@@ -36,6 +37,10 @@ class ConfigError(InputError):
 
 class ScaleUnobservable(DropzoneError):
     """The platform motion does not determine the metric similarity transform."""
+
+
+class ScaleInconsistent(ScaleUnobservable):
+    """The motion would fix the scale, but reconstruction and odometry disagree beyond their noise."""
 
 
 class ReconstructionFailed(DropzoneError):
@@ -69,6 +74,7 @@ EXIT_CODES: dict[type[DropzoneError], int] = {
     InputError: 10,
     ConfigError: 11,
     ScaleUnobservable: 20,
+    ScaleInconsistent: 23,
     ReconstructionFailed: 21,
     SegmentationFailed: 22,
     NoSafeZone: 30,
