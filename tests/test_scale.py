@@ -257,3 +257,117 @@ def test_noise_estimate_tracks_true_noise():
     for sigma in (0.02, 0.05, 0.1):
         odo = corrupt_odometry(flight.odometry, noise_m=sigma, seed=9)
         assert estimate_noise_m(odo.position_enu_m) == pytest.approx(sigma, rel=0.15)
+
+
+# --- noise-sized kernel, unmeasured altitude, quality guard (issue 18) ----------------------------
+
+def _gps_flight(noise_m: float, seed: int = 0, flatten_z: bool = True, legs: int = 3):
+    """A caliterra-like survey: 150 m legs 40 m apart at 5 m/s, true altitude 50 -> 60 m, 1 Hz GPS
+    with ``noise_m`` horizontal noise and (``flatten_z``) an altitude flattened to one value;
+    frames every 2 s on the fixes' stamps.  Returns (noisy odometry, frame times, true T_wc)."""
+    from perception.geometry import matrix_to_quat_wxyz
+
+    rng = np.random.default_rng(seed)
+    corners = [np.array([0.0, 0.0])]
+    for k in range(legs):
+        x_end = 150.0 if k % 2 == 0 else 0.0
+        corners.append(np.array([x_end, 40.0 * k]))
+        if k < legs - 1:
+            corners.append(np.array([x_end, 40.0 * (k + 1)]))
+    pts = np.array(corners)
+    knots = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    t = np.arange(0.0, knots[-1] / 5.0, 1.0)
+    s = 5.0 * t
+    xy = np.stack([np.interp(s, knots, pts[:, i]) for i in range(2)], axis=1)
+    z = 50.0 + 10.0 * t / t[-1]
+    vel = np.gradient(xy, t, axis=0)
+    yaw = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))
+    quat = matrix_to_quat_wxyz(Rotation.from_euler("z", yaw[:, None]).as_matrix())
+    true = Odometry(t, np.column_stack([xy, z]), quat, np.zeros((len(t), 3)))
+    frame_t = t[::2]
+    T_true = true.camera_poses_at(frame_t, camera())
+    pos = true.position_enu_m.copy()
+    pos[:, :2] += rng.normal(0.0, noise_m, (len(t), 2))
+    if flatten_z:
+        pos[:, 2] = 53.715
+    else:
+        pos[:, 2] += rng.normal(0.0, noise_m, len(t))
+    return Odometry(t, pos, quat, true.velocity_enu_m_s), frame_t, T_true
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_gps_noise_flattened_altitude_scale_within_gps_noise(seed):
+    odo, frame_t, T_true = _gps_flight(noise_m=1.5, seed=seed)
+    sim = random_sim(seed)
+    recon = reconstruction_from(T_true, sim)
+    fit = ground_scale(recon, frame_t, odo, camera(), capture=CaptureConfig(max_odometry_gap_s=0.5))
+    assert fit.measured_axes.tolist() == [True, True, False] and "planar" in fit.method
+    assert fit.to_report()["measured_axes"] == ["x", "y"]
+    assert 0.7 < fit.observability.noise_m < 2.5  # the GPS's metres, estimated from the odometry
+    assert fit.residuals.inlier_threshold_m > 3.0  # a kernel in metres, not the VIO-grade 0.3 m
+    assert fit.sim.inlier_ratio > 0.8
+    assert abs(fit.sim.s / sim.s - 1.0) < 0.02
+    # mapped camera centres agree with the GPS horizontally within its noise (√2 σ ≈ 2.1 m RMS)
+    c = fit.sim.apply_points(recon.camera_centres)[:, :2]
+    gps = associate(frame_t, odo, camera(), max_gap_s=0.5).camera_centres[:, :2]
+    assert np.sqrt(np.mean(np.sum((c - gps) ** 2, axis=1))) < 3.0
+    assert np.sqrt(np.mean(np.sum((c - T_true[:, :2, 3]) ** 2, axis=1))) < 1.5
+
+
+def test_same_flight_with_vio_noise_gets_a_centimetre_kernel():
+    odo, frame_t, T_true = _gps_flight(noise_m=0.02, seed=1, flatten_z=False)
+    sim = random_sim(1)
+    fit = ground_scale(reconstruction_from(T_true, sim), frame_t, odo, camera())
+    assert fit.measured_axes.all() and "planar" not in fit.method
+    assert fit.residuals.inlier_threshold_m < 0.3
+    assert abs(fit.sim.s / sim.s - 1.0) < 1e-3
+
+
+def test_flattened_altitude_without_attitudes_refused():
+    odo, frame_t, T_true = _gps_flight(noise_m=1.5, seed=0)
+    recon = reconstruction_from(T_true, random_sim(0))
+    C_p = associate(frame_t, odo, camera(), max_gap_s=0.5).camera_centres
+    with pytest.raises(ScaleUnobservable, match="does not measure altitude.*no attitudes"):
+        fit_relative_sim3(recon.camera_centres, C_p, robust=True, measured=np.array([True, True, False]))
+
+
+def test_frames_that_do_not_match_the_flight_are_refused():
+    from perception.errors import ScaleInconsistent
+
+    odo, frame_t, T_true = _gps_flight(noise_m=1.5, seed=2)
+    rng = np.random.default_rng(5)
+    shuffled = reconstruction_from(T_true[rng.permutation(len(T_true))], random_sim(2))
+    with pytest.raises(ScaleInconsistent, match="disagree.*inlier ratio 0\\.\\d+ < 0\\.5"):
+        ground_scale(shuffled, frame_t, odo, camera())
+
+
+def test_a_handful_of_inliers_is_never_observable():
+    from perception.errors import ScaleInconsistent
+
+    flight, sim, recon = _setup(seed=3)
+    C_v = recon.camera_centres.copy()
+    C_p = associate(flight.frame_t, flight.odometry, camera(), max_gap_s=0.5).camera_centres
+    rng = np.random.default_rng(0)
+    C_v[6:] = C_v[6:][rng.permutation(len(C_v) - 6)] + rng.normal(0, 2.0 / sim.s, (len(C_v) - 6, 3))
+    with pytest.raises(ScaleInconsistent, match="inlier"):
+        fit_relative_sim3(C_v, C_p, robust=True, noise_m=0.05)
+    # six exact frames spread over the flight: all inliers, yet too few displacements (11) to trust
+    six = np.linspace(0, len(C_p) - 1, 6).astype(int)
+    with pytest.raises(ScaleInconsistent, match="11 inlier displacements < 12"):
+        fit_relative_sim3(recon.camera_centres[six], C_p[six], robust=True, noise_m=0.05)
+
+
+def test_gravity_check_off_is_refused():
+    from perception.errors import ScaleInconsistent
+
+    flight, sim, recon = _setup(seed=1)
+    odo = corrupt_odometry(flight.odometry, noise_m=0.05, seed=1)
+    tilt = Rotation.from_euler("x", 25, degrees=True).as_matrix()
+    from dataclasses import replace
+
+    T = recon.T_wc.copy()
+    T[:, :3, :3] = tilt @ T[:, :3, :3]  # attitudes 25° off the motion's rotation
+    with pytest.raises(ScaleInconsistent, match="gravity check 2\\d\\.\\d° > 10°"):
+        ground_scale(replace(recon, T_wc=T), flight.frame_t, odo, camera())
+    fit = ground_scale(recon, flight.frame_t, odo, camera())  # consistent attitudes pass
+    assert fit.gravity_check_deg < 2.0
