@@ -18,7 +18,8 @@ Beyond the paper:
   (attitudes) and the scale and heading from a 2-D similarity of the horizontal displacements;
 * a quality guard: a fit with an inlier ratio below ``min_inlier_ratio``, fewer than
   ``min_inliers`` inlier displacements, an inlier residual RMS above ``max_residual_ratio`` of the
-  displacement RMS, or a gravity check beyond ``max_gravity_check_deg`` raises
+  displacement RMS, a median residual at some stride beyond the kernel (drift or distortion
+  that noise does not explain), or a gravity check beyond ``max_gravity_check_deg`` raises
   :class:`ScaleInconsistent` (the motion would fix the scale; the two disagree);
 * a residual report (RMS of ``‖ΔC_p − s R ΔC_v‖``, inlier ratio, per stride);
 * an observability guard: hover (platform extent small in absolute terms or against the
@@ -132,8 +133,10 @@ class Observability:
 class ResidualReport:
     """Residuals ``r = ‖ΔC_p − s R ΔC_v‖`` (m) of a fit over the stacked displacements.
 
-    Inliers are displacements with ``r ≤ inlier_threshold_m`` (the Cauchy width
-    ``robust_scale_m``, where the weight falls to 1/2); ``rms_by_stride_m`` maps η → RMS.
+    Inliers are displacements with ``r ≤ inlier_threshold_m`` (the Cauchy width, where the weight
+    falls to 1/2); ``rms_by_stride_m`` / ``median_by_stride_m`` map η → RMS / median.  Odometry
+    noise alone leaves the same residual at every stride; a median growing with η beyond the
+    kernel is drift or distortion that no similarity explains.
     """
 
     rms_m: float
@@ -144,6 +147,7 @@ class ResidualReport:
     inlier_threshold_m: float
     n_displacements: int
     rms_by_stride_m: dict[int, float]
+    median_by_stride_m: dict[int, float]
 
 
 @dataclass(frozen=True)
@@ -197,6 +201,7 @@ class ScaleFit:
                 "median_m": f(self.residuals.median_m), "max_m": f(self.residuals.max_m),
                 "inlier_threshold_m": f(self.residuals.inlier_threshold_m),
                 "rms_by_stride_m": {str(k): f(v) for k, v in self.residuals.rms_by_stride_m.items()},
+                "median_by_stride_m": {str(k): f(v) for k, v in self.residuals.median_by_stride_m.items()},
             },
             "time_offset": None if self.time_offset is None else {
                 "offset_s": f(self.time_offset.offset_s), "residual_m": f(self.time_offset.residual_m),
@@ -251,10 +256,11 @@ def unmeasured_axes(centres: np.ndarray) -> np.ndarray:
     return out
 
 
-def kernel_width_m(noise_m: float, n_axes: int, factor: float) -> float:
+def kernel_width_m(noise_m: float, n_axes: int, factor: float, min_m: float = 0.1) -> float:
     """Cauchy width (m) for displacement residuals: ``factor`` × the RMS norm √(2 n_axes) σ that
-    per-axis position noise σ (floored at :data:`NOISE_FLOOR_M`) leaves on a displacement."""
-    return float(factor * np.sqrt(2.0 * n_axes) * max(float(noise_m), NOISE_FLOOR_M))
+    per-axis position noise σ leaves on a displacement, at least ``min_m`` (the reconstruction's
+    own noise, which smooth EKF odometry does not show)."""
+    return float(max(factor * np.sqrt(2.0 * n_axes) * max(float(noise_m), NOISE_FLOOR_M), min_m))
 
 
 def check_observability(
@@ -317,6 +323,7 @@ def residual_report(
         inlier_threshold_m=float(inlier_threshold_m),
         n_displacements=len(r),
         rms_by_stride_m={int(eta): float(np.sqrt(np.mean(r[labels == eta] ** 2))) for eta in np.unique(labels)},
+        median_by_stride_m={int(eta): float(np.median(r[labels == eta])) for eta in np.unique(labels)},
     )
 
 
@@ -419,6 +426,7 @@ def fit_relative_sim3(
     robust: bool = False,
     robust_scale_m: float | None = None,
     kernel_noise_factor: float = 2.0,
+    min_kernel_m: float = 0.1,
     min_displacement_m: float = 2.0,
     min_noise_ratio: float = 10.0,
     noise_m: float | None = None,
@@ -476,7 +484,7 @@ def fit_relative_sim3(
     if recon_motion <= 1e-12 * max(1.0, float(np.max(np.abs(C_v)))):
         raise ScaleUnobservable(f"reconstruction camera centres do not move (largest displacement {recon_motion:.3g})")
     c = float(robust_scale_m) if robust_scale_m is not None else kernel_width_m(
-        obs.noise_m, int(axes.sum()), kernel_noise_factor)
+        obs.noise_m, int(axes.sum()), kernel_noise_factor, min_kernel_m)
 
     have_att = R_v is not None and R_p is not None
     g_v: np.ndarray | None = None
@@ -598,6 +606,11 @@ def _check_quality(
     if not ratio <= max_residual_ratio:
         failed.append(f"inlier residual RMS {report.rms_inliers_m:.3g} m is {ratio:.3f} of the displacement RMS "
                       f"{displacement_rms_m:.3g} m (> {max_residual_ratio:g})")
+    worst = max(report.median_by_stride_m.items(), key=lambda kv: kv[1], default=None)
+    if worst is not None and worst[1] > report.inlier_threshold_m:
+        failed.append(f"median residual at stride {worst[0]} is {worst[1]:.3g} m, beyond the noise kernel "
+                      f"{report.inlier_threshold_m:.3g} m (medians by stride: "
+                      + ", ".join(f"{k}: {v:.3g}" for k, v in report.median_by_stride_m.items()) + " m)")
     if gravity_deg is not None and gravity_deg > max_gravity_check_deg:
         what = "attitude spread about gravity" if gravity_resolved else "gravity check"
         failed.append(f"{what} {gravity_deg:.1f}° > {max_gravity_check_deg:g}°")
@@ -667,7 +680,7 @@ def ground_scale(
     fit = fit_relative_sim3(
         recon.T_wc[use, :3, 3], assoc.T_world_camera[use, :3, 3],
         strides=scale.strides, robust=scale.robust, robust_scale_m=scale.robust_scale_m,
-        kernel_noise_factor=scale.kernel_noise_factor,
+        kernel_noise_factor=scale.kernel_noise_factor, min_kernel_m=scale.min_kernel_m,
         min_displacement_m=scale.min_displacement_m, min_noise_ratio=scale.min_noise_ratio, noise_m=noise_m,
         noise_source=noise_source, measured=measured,
         R_v=recon.T_wc[use, :3, :3], R_p=assoc.T_world_camera[use, :3, :3],

@@ -371,3 +371,17 @@ def test_gravity_check_off_is_refused():
         ground_scale(replace(recon, T_wc=T), flight.frame_t, odo, camera())
     fit = ground_scale(recon, flight.frame_t, odo, camera())  # consistent attitudes pass
     assert fit.gravity_check_deg < 2.0
+
+
+def test_reconstruction_distorted_beyond_the_gps_noise_is_refused():
+    """caliterra's failure mode: the images' scale drifts against the GPS's by tens of percent
+    (its per-line scales run 26..45 against one another)."""
+    from perception.errors import ScaleInconsistent
+
+    odo, frame_t, T_true = _gps_flight(noise_m=1.5, seed=4)
+    warped = T_true.copy()
+    grow = 1.0 + np.linspace(0.0, 1.0, len(warped))[:, None]  # step lengths double along the flight
+    steps = np.diff(T_true[:, :2, 3], axis=0) * grow[1:]
+    warped[1:, :2, 3] = T_true[0, :2, 3] + np.cumsum(steps, axis=0)
+    with pytest.raises(ScaleInconsistent, match="median residual at stride"):
+        ground_scale(reconstruction_from(warped, random_sim(4)), frame_t, odo, camera())
