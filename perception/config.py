@@ -128,10 +128,13 @@ class TraversabilityConfig(_Section):
     d_soft_m: Pos = Field(1.5, description="clearance above which T_clear = 1 (m)")
     d_hard_m: NonNeg = Field(0.5, description="clearance below which T_clear = 0 (m)")
     step_m: Pos = Field(0.25, description="height step between neighbours that makes a cell a hazard (m)")
+    max_bump_m: Pos = Field(
+        0.08, description="wheel-scale roughness: largest |h - 3x3 mean| geometry certifies (m)")
+    min_geo_conf: Unit = Field(0.5, description="depth confidence below which geometry certifies nothing")
     w_s: Unit = Field(0.4, description="weight of T_slope in T_geo")
     w_r: Unit = Field(0.3, description="weight of T_rough in T_geo")
     w_c: Unit = Field(0.3, description="weight of T_clear in T_geo")
-    alpha: Unit = Field(0.5, description="α: geometry weight in T = (α T_geo + (1-α) T_sem) p_conf")
+    alpha: Unit = Field(0.5, description="α: T = T_geo · T_sem^(1-α) · p_conf (1: geometry alone)")
     tau: dict[int, Unit] = Field(default_factory=_default_tau, description="τ: semantic compatibility per class id")
     obstacle_classes: tuple[int, ...] = Field(
         (5, 6, 7, 8, 9, 10), description="classes that occupy a cell for clearance"

@@ -11,6 +11,20 @@ is occupied), scores in [0, 1].  Unknown cells (no points) have T = T_geo = T_se
 NaN height/slope/roughness, class 0 and ``known = False``.  A known cell whose k-neighbourhood
 holds fewer than 3 known cells, or only collinear ones, has no defined plane: its slope is NaN
 and T_slope = 0 (conservative — such an isolated cell is no place to land).
+
+Geometric veto and fusion (issue 18).  Geometry's verdict is a certification
+(:func:`geometry_certified`: confident depth, slope below ``s_hard_deg``, wheel-scale bumps below
+``max_bump_m``, no height step, and ``d_hard_m`` of clearance from geometric hazards — steep
+cells and height steps); the paper's weighted score ``S = w_s T_slope + w_r T_rough + w_c T_clear``
+only ranks certified cells: ``T_geo = (1 + S) / 2`` where certified, 0 elsewhere, so geometry
+alone calls a cell traversable (T > 0.5) exactly when it certifies it and S > 0.  The paper's S
+alone is no veto (a cell whose roughness score is 0 still reaches 0.7), and its k' roughness is
+none either: its 2 m window's height std also counts slope and the foot of a neighbouring wall
+(it failed 8–22 % of truly traversable cells on synthetic scenes); the bump is the wheel-scale
+measure.  Fusion is a product, ``T = T_geo · T_sem^(1 − α) · p_conf``: τ <= 1, so semantics may
+lower T (τ = 0 vetoes) but never lift it above geometry's verdict, and α = 1 is geometry alone.
+The blend of eq. 16 could lift a cell geometry rejects (T_geo = 0.2, τ = 0.9 gives 0.55) and let a
+τ = 0 class pass once T_geo > 0.1 at α < 0.5.
 """
 
 from __future__ import annotations
@@ -31,6 +45,8 @@ __all__ = [
     "slope_deg",
     "roughness_m",
     "height_step_m",
+    "bump_m",
+    "geometry_certified",
     "occupied_cells",
     "clearance_m",
     "ramp_down",
@@ -152,6 +168,39 @@ def height_step_m(height: np.ndarray, known: np.ndarray) -> np.ndarray:
     return out
 
 
+def bump_m(height: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Wheel-scale roughness (rows, cols) in metres: ``|h̄ − mean of the known 3x3 neighbourhood|``.
+
+    A plane gives 0 whatever its slope (the 3x3 mean of a plane is its centre value), so this
+    isolates rocks, kerbs and holes of about a cell, the scale of a UGV wheel.  NaN on unknown cells.
+    """
+    one = np.ones(3)
+    m = known.astype(np.float64)
+    h_ref = float(height[known].mean()) if known.any() else 0.0
+    hm = np.where(known, height - h_ref, 0.0)
+    out = np.full(height.shape, np.nan)
+    out[known] = np.abs(hm[known] - _box(hm, one, one)[known] / _box(m, one, one)[known])
+    return out
+
+
+def geometry_certified(
+    known: np.ndarray, conf: np.ndarray, slope: np.ndarray, bump: np.ndarray, step: np.ndarray, res: float,
+    cfg: TraversabilityConfig,
+) -> np.ndarray:
+    """Cells (rows, cols) bool that geometry alone certifies for a UGV, semantics ignored.
+
+    Known with depth confidence >= ``min_geo_conf``, a defined slope <= ``s_hard_deg``,
+    wheel-scale bump (:func:`bump_m`) <= ``max_bump_m``, not a step > ``step_m``, and at least
+    ``d_hard_m`` from every geometric hazard cell (slope > ``s_hard_deg`` or step > ``step_m``;
+    an unknown cell is no hazard, it is simply never certified).  NaN compares False: not certified.
+    """
+    with np.errstate(invalid="ignore"):
+        hazard = known & ((slope > cfg.s_hard_deg) | (step > cfg.step_m))
+        ok = (known & (conf >= cfg.min_geo_conf) & (slope <= cfg.s_hard_deg) & (bump <= cfg.max_bump_m)
+              & (step <= cfg.step_m))
+    return ok & (clearance_m(hazard, res) >= cfg.d_hard_m)
+
+
 def occupied_cells(
     class_id: np.ndarray, known: np.ndarray, slope: np.ndarray, step: np.ndarray, cfg: TraversabilityConfig
 ) -> np.ndarray:
@@ -194,8 +243,13 @@ def tau_lookup(cfg: TraversabilityConfig) -> np.ndarray:
 
 
 def fuse(T_geo: np.ndarray, T_sem: np.ndarray, conf: np.ndarray, known: np.ndarray, alpha: float) -> np.ndarray:
-    """T = (α T_geo + (1 - α) T_sem) p_conf on known cells, 0 elsewhere (eq. 16)."""
-    return np.where(known, (alpha * T_geo + (1.0 - alpha) * T_sem) * conf, 0.0)
+    """T = T_geo · T_sem^(1 − α) · p_conf on known cells, 0 elsewhere (module docstring).
+
+    T_sem in [0, 1], so T <= T_geo p_conf cell by cell: semantics never lifts T above geometry's
+    verdict; α = 1 is geometry alone.  (Replaces eq. 16's blend, which could.)
+    """
+    sem = np.power(np.clip(T_sem, 0.0, 1.0), 1.0 - alpha)
+    return np.where(known, T_geo * sem * conf, 0.0)
 
 
 def with_alpha(tmap: TraversabilityMap, alpha: float) -> np.ndarray:
@@ -213,14 +267,15 @@ def traversability_from_grid(grid: BevGrid, cfg: TraversabilityConfig | None = N
     step = height_step_m(height, known)
     occ = occupied_cells(grid.class_id, known, slope, step, cfg)
     clear = clearance_m(occ, grid.res)
+    conf = np.where(known, grid.conf, 0.0)
+    certified = geometry_certified(known, conf, slope, bump_m(height, known), step, grid.res, cfg)
     t_geo = (
         cfg.w_s * ramp_down(slope, cfg.s_soft_deg, cfg.s_hard_deg)
         + cfg.w_r * ramp_down(rough, cfg.sigma_soft_m, cfg.sigma_hard_m)
         + cfg.w_c * ramp_up(clear, cfg.d_hard_m, cfg.d_soft_m)
     )
-    t_geo = np.where(known, t_geo, 0.0)
+    t_geo = np.where(certified, 0.5 * (1.0 + t_geo), 0.0)  # the geometric veto; S ranks certified cells
     t_sem = np.where(known, tau_lookup(cfg)[grid.class_id], 0.0)
-    conf = np.where(known, grid.conf, 0.0)
     T = fuse(t_geo, t_sem, conf, known, cfg.alpha)
     log.debug("traversability: %d of %d cells known, %d occupied", int(known.sum()), known.size, int(occ.sum()))
     return TraversabilityMap(
