@@ -1,4 +1,5 @@
-"""Straightforward per-cell reference of the traversability layers (paper eqs. 8–16).
+"""Straightforward per-cell reference of the traversability layers (paper eqs. 8–15, the
+geometric veto and the product fusion of issue 18).
 
 Deliberately naive — Python loops over points and cells, two-pass statistics, ``np.linalg.eigh``
 per cell, brute-force nearest occupied cell — so it shares no code path with the vectorised
@@ -100,11 +101,20 @@ def reference_layers(
                 hazard = (not math.isnan(slope[i, j]) and slope[i, j] > cfg.s_hard_deg) or step[i, j] > cfg.step_m
                 occupied[i, j] = int(cls[i, j]) in cfg.obstacle_classes or hazard
     occ = np.argwhere(occupied)
+    hazards = np.argwhere(known & (np.nan_to_num(step) > cfg.step_m))
     clearance = np.full((rows, cols), np.inf)
+    certified = np.zeros((rows, cols), dtype=bool)
     for i in range(rows):
         for j in range(cols):
             if len(occ):
                 clearance[i, j] = res * float(np.sqrt(((occ - (i, j)) ** 2).sum(axis=1)).min())
+            if not known[i, j] or math.isnan(slope[i, j]):
+                continue
+            nb3 = neighbours(i, j, 3)
+            bump = abs(height[i, j] - float(np.mean([height[a, b] for a, b in nb3])))
+            d_hazard = res * float(np.sqrt(((hazards - (i, j)) ** 2).sum(axis=1)).min()) if len(hazards) else np.inf
+            certified[i, j] = (pconf[i, j] >= cfg.min_geo_conf and slope[i, j] <= cfg.certify_slope_deg
+                               and bump <= cfg.max_bump_m and step[i, j] <= cfg.step_m and d_hazard >= cfg.d_hard_m)
 
     t_geo = np.zeros((rows, cols))
     t_sem = np.zeros((rows, cols))
@@ -114,13 +124,14 @@ def reference_layers(
         for j in range(cols):
             if not known[i, j]:
                 continue
-            t_geo[i, j] = (
+            score = (
                 cfg.w_s * _ramp_down(slope[i, j], cfg.s_soft_deg, cfg.s_hard_deg)
                 + cfg.w_r * _ramp_down(rough[i, j], cfg.sigma_soft_m, cfg.sigma_hard_m)
                 + cfg.w_c * _ramp_up(clearance[i, j], cfg.d_hard_m, cfg.d_soft_m)
             )
+            t_geo[i, j] = 0.5 * (1.0 + score) if certified[i, j] else 0.0  # the geometric veto
             t_sem[i, j] = tau[int(cls[i, j])]
-            T[i, j] = (cfg.alpha * t_geo[i, j] + (1 - cfg.alpha) * t_sem[i, j]) * pconf[i, j]
+            T[i, j] = t_geo[i, j] * t_sem[i, j] ** (1.0 - cfg.alpha) * pconf[i, j]
     return {
         "height": height, "slope": slope, "roughness": rough, "clearance": clearance,
         "T_geo": t_geo, "T_sem": t_sem, "conf": pconf, "T": T, "class": cls, "count": count,

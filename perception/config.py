@@ -128,6 +128,7 @@ class TraversabilityConfig(_Section):
     d_soft_m: Pos = Field(1.5, description="clearance above which T_clear = 1 (m)")
     d_hard_m: NonNeg = Field(0.5, description="clearance below which T_clear = 0 (m)")
     step_m: Pos = Field(0.25, description="height step between neighbours that makes a cell a hazard (m)")
+    certify_slope_deg: Pos = Field(15.0, description="steepest slope geometry certifies for a landing footprint (deg)")
     max_bump_m: Pos = Field(
         0.08, description="wheel-scale roughness: largest |h - 3x3 mean| geometry certifies (m)")
     min_geo_conf: Unit = Field(0.5, description="depth confidence below which geometry certifies nothing")

@@ -13,9 +13,8 @@ holds fewer than 3 known cells, or only collinear ones, has no defined plane: it
 and T_slope = 0 (conservative — such an isolated cell is no place to land).
 
 Geometric veto and fusion (issue 18).  Geometry's verdict is a certification
-(:func:`geometry_certified`: confident depth, slope below ``s_hard_deg``, wheel-scale bumps below
-``max_bump_m``, no height step, and ``d_hard_m`` of clearance from geometric hazards — steep
-cells and height steps); the paper's weighted score ``S = w_s T_slope + w_r T_rough + w_c T_clear``
+(:func:`geometry_certified`: confident depth, slope below ``certify_slope_deg``, wheel-scale bumps below
+``max_bump_m``, no height step, and ``d_hard_m`` of clearance from height steps); the paper's weighted score ``S = w_s T_slope + w_r T_rough + w_c T_clear``
 only ranks certified cells: ``T_geo = (1 + S) / 2`` where certified, 0 elsewhere, so geometry
 alone calls a cell traversable (T > 0.5) exactly when it certifies it and S > 0.  The paper's S
 alone is no veto (a cell whose roughness score is 0 still reaches 0.7), and its k' roughness is
@@ -189,14 +188,15 @@ def geometry_certified(
 ) -> np.ndarray:
     """Cells (rows, cols) bool that geometry alone certifies for a UGV, semantics ignored.
 
-    Known with depth confidence >= ``min_geo_conf``, a defined slope <= ``s_hard_deg``,
+    Known with depth confidence >= ``min_geo_conf``, a defined slope <= ``certify_slope_deg``,
     wheel-scale bump (:func:`bump_m`) <= ``max_bump_m``, not a step > ``step_m``, and at least
-    ``d_hard_m`` from every geometric hazard cell (slope > ``s_hard_deg`` or step > ``step_m``;
-    an unknown cell is no hazard, it is simply never certified).  NaN compares False: not certified.
+    ``d_hard_m`` from every height-step cell (step > ``step_m``; the PCA slope is no hazard source
+    here: its k window smears a wall over cells that are flat, and a steep cell is already
+    uncertified itself; an unknown cell is never certified).  NaN compares False: not certified.
     """
     with np.errstate(invalid="ignore"):
-        hazard = known & ((slope > cfg.s_hard_deg) | (step > cfg.step_m))
-        ok = (known & (conf >= cfg.min_geo_conf) & (slope <= cfg.s_hard_deg) & (bump <= cfg.max_bump_m)
+        hazard = known & (step > cfg.step_m)
+        ok = (known & (conf >= cfg.min_geo_conf) & (slope <= cfg.certify_slope_deg) & (bump <= cfg.max_bump_m)
               & (step <= cfg.step_m))
     return ok & (clearance_m(hazard, res) >= cfg.d_hard_m)
 

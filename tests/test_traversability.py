@@ -151,7 +151,8 @@ def test_tilted_plane_gives_its_slope_everywhere(ax, ay):
     steep = expected > 25.0  # every cell a hazard: clearance 0 everywhere, else nothing occupied
     np.testing.assert_array_equal(m.clearance, np.zeros(m.shape) if steep else np.full(m.shape, np.inf))
     t_rough = float(ramp_down(m.roughness[6, 7], 0.03, 0.1))
-    assert m.T_geo[6, 7] == pytest.approx(0.4 * t_slope + 0.3 * t_rough + (0.0 if steep else 0.3))
+    score = 0.4 * t_slope + 0.3 * t_rough + (0.0 if steep else 0.3)
+    assert m.T_geo[6, 7] == pytest.approx(0.0 if steep else 0.5 * (1.0 + score))  # steep: vetoed
 
 
 def test_plane_with_hole_ignores_empty_cells():
@@ -175,9 +176,8 @@ def test_collinear_neighbourhood_has_no_slope():
     xyz, cls = grid_points_at_centres(1, 8, lambda x, y: 0.1 * x)
     m = traversability_map((xyz, cls), cfg(), window=(0.0, 0.0, 1, 8))
     assert np.isnan(m.slope).all()
-    # T_slope = 0 (conservative), roughness of a gentle ramp and infinite clearance remain.
-    expected = 0.3 * ramp_down(m.roughness, 0.03, 0.10) + 0.3
-    np.testing.assert_allclose(m.T_geo, expected)
+    # no plane, so geometry certifies nothing: vetoed (T_slope = 0 alone would have left 0.3 + ...)
+    np.testing.assert_array_equal(m.T_geo, 0.0)
 
 
 def test_smallest_eigenvector_matches_lapack():
@@ -212,8 +212,9 @@ def test_step_gives_roughness_and_clearance():
     t_clear = np.clip((expected - 0.5) / 1.0, 0, 1)
     t_slope = ramp_down(m.slope[4], 10.0, 25.0)
     t_rough = ramp_down(m.roughness[4], 0.03, 0.10)
-    np.testing.assert_allclose(m.T_geo[4], 0.4 * t_slope + 0.3 * t_rough + 0.3 * t_clear)
-    assert m.T_geo[4, 9] < 0.4 and m.T_geo[4, 0] > m.T_geo[4, 5]
+    certified = expected >= 0.5  # d_hard_m from the step's hazard columns
+    np.testing.assert_allclose(m.T_geo[4], np.where(certified, 0.5 * (1 + 0.4 * t_slope + 0.3 * t_rough + 0.3 * t_clear), 0))
+    assert m.T_geo[4, 9] == 0.0 and m.T_geo[4, 8] == 0.0 and m.T_geo[4, 0] > m.T_geo[4, 5] > 0.5
 
 
 def test_small_step_is_no_hazard():
@@ -245,7 +246,8 @@ def test_ramps_and_fusion():
     m = traversability_map((xyz, cls, conf), c)
     tau = np.array([c.tau[i] for i in range(11)])
     np.testing.assert_allclose(m.T_sem[m.known], tau[m.class_id[m.known]])
-    np.testing.assert_allclose(m.T, np.where(m.known, (0.3 * m.T_geo + 0.7 * m.T_sem) * m.conf, 0.0))  # eq. 16
+    np.testing.assert_allclose(m.T, np.where(m.known, m.T_geo * m.T_sem ** 0.7 * m.conf, 0.0))
+    assert (m.T <= m.T_geo * m.conf + 1e-12).all()  # semantics never lifts T above geometry
     np.testing.assert_allclose(with_alpha(m, 0.3), m.T)
     np.testing.assert_allclose(with_alpha(m, 1.0), m.T_geo * m.conf)
     assert ((m.T >= 0) & (m.T <= 1)).all()
@@ -258,8 +260,7 @@ def test_single_cell_cloud():
     assert (m.x0, m.y0) == (1.0, 2.0)
     assert m.height[0, 0] == pytest.approx(6.0) and m.class_id[0, 0] == 2 and m.conf[0, 0] == pytest.approx(0.7)
     assert np.isnan(m.slope[0, 0]) and m.roughness[0, 0] == 0.0 and np.isinf(m.clearance[0, 0])
-    assert m.T_geo[0, 0] == pytest.approx(0.6)  # T_slope 0 (no plane), T_rough 1, T_clear 1
-    assert m.T[0, 0] == pytest.approx((0.5 * 0.6 + 0.5 * 0.8) * 0.7)
+    assert m.T_geo[0, 0] == 0.0 and m.T[0, 0] == 0.0  # no plane: geometry certifies nothing
 
 
 # --- fast == per-cell reference ---------------------------------------------------------------------
