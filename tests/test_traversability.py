@@ -152,7 +152,8 @@ def test_tilted_plane_gives_its_slope_everywhere(ax, ay):
     np.testing.assert_array_equal(m.clearance, np.zeros(m.shape) if steep else np.full(m.shape, np.inf))
     t_rough = float(ramp_down(m.roughness[6, 7], 0.03, 0.1))
     score = 0.4 * t_slope + 0.3 * t_rough + (0.0 if steep else 0.3)
-    assert m.T_geo[6, 7] == pytest.approx(0.0 if steep else 0.5 * (1.0 + score))  # steep: vetoed
+    certified = expected <= 15.0  # certify_slope_deg
+    assert m.T_geo[6, 7] == pytest.approx(0.5 * (1.0 + score) if certified else 0.0)  # too steep: vetoed
 
 
 def test_plane_with_hole_ignores_empty_cells():
