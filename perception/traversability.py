@@ -46,6 +46,7 @@ __all__ = [
     "height_step_m",
     "bump_m",
     "geometry_certified",
+    "geometry_verdict",
     "occupied_cells",
     "clearance_m",
     "ramp_down",
@@ -199,6 +200,12 @@ def geometry_certified(
         ok = (known & (conf >= cfg.min_geo_conf) & (slope <= cfg.certify_slope_deg) & (bump <= cfg.max_bump_m)
               & (step <= cfg.step_m))
     return ok & (clearance_m(hazard, res) >= cfg.d_hard_m)
+
+
+def geometry_verdict(tmap: TraversabilityMap) -> np.ndarray:
+    """Cells (rows, cols) bool that geometry alone calls traversable: known and T_geo > 0.5, i.e.
+    certified (:func:`geometry_certified`) with a positive score.  The zone veto of the planner."""
+    return tmap.known & (np.nan_to_num(tmap.T_geo, nan=0.0) > 0.5)
 
 
 def occupied_cells(

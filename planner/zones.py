@@ -34,6 +34,7 @@ import numpy as np
 from perception.config import ZoneConfig
 from perception.errors import InputError, NoSafeZone
 from perception.geometry import enu_to_geodetic
+from perception.traversability import geometry_verdict
 from perception.types import TraversabilityMap, Zone
 from planner.reachability import Reachability, build_reachability
 
@@ -107,10 +108,11 @@ def disk_kernel(radius_m: float, res: float) -> np.ndarray:
 
 def footprint_safe(tmap: TraversabilityMap, cfg: ZoneConfig) -> tuple[np.ndarray, np.ndarray]:
     """``(safe, T_mean)`` (rows, cols): whether the footprint disk about each cell is wholly on the grid,
-    known and >= ``T_th`` with ``footprint_radius_m + res/2`` clearance, and the footprint-mean T."""
+    known, >= ``T_th``, certified by geometry alone (semantics cannot overrule it) and has
+    ``footprint_radius_m + res/2`` clearance, and the footprint-mean T."""
     kernel = disk_kernel(cfg.footprint_radius_m, tmap.res)
     with np.errstate(invalid="ignore"):
-        good = tmap.known & (tmap.T >= cfg.T_th)
+        good = tmap.known & (tmap.T >= cfg.T_th) & geometry_verdict(tmap)  # geometric veto (issue 18)
         clear = tmap.clearance >= cfg.footprint_radius_m + 0.5 * tmap.res
     # Erosion with a zero border: a footprint that leaves the grid is unknown, hence unsafe.
     safe = cv2.erode(good.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0

@@ -22,6 +22,7 @@ from perception.traversability import (  # noqa: E402
     ramp_down,
     ramp_up,
     smallest_eigenvector_sym3,
+    traversability_from_grid,
     traversability_map,
     with_alpha,
 )
@@ -347,3 +348,91 @@ def test_render_traversability_pngs(tmp_path):
     assert sorted(paths) == ["T", "T_geo", "T_sem"]
     for p in paths.values():
         assert cv2.imread(str(p)) is not None
+
+
+# --- geometric veto (issue 18): semantics can never make rough or stepped ground selectable ---------
+
+def _grid(height: np.ndarray, cls: np.ndarray, conf: float | np.ndarray = 1.0):
+    from perception.bev import BevGrid
+
+    shape = height.shape
+    return BevGrid(0.0, 0.0, RES, np.ones(shape, np.int64), height.astype(np.float64), cls.astype(np.uint8),
+                   np.broadcast_to(np.asarray(conf, np.float64), shape).copy())
+
+
+def _paper_blend_T(m, c):
+    """What eq. 16 (α T_geo + (1 − α) τ) p_conf with the paper's weighted T_geo gave on this map."""
+    S = (c.w_s * ramp_down(m.slope, c.s_soft_deg, c.s_hard_deg) + c.w_r * ramp_down(m.roughness, c.sigma_soft_m, c.sigma_hard_m)
+         + c.w_c * np.nan_to_num(np.clip((m.clearance - c.d_hard_m) / (c.d_soft_m - c.d_hard_m), 0, 1), nan=1.0))
+    return (c.alpha * S + (1 - c.alpha) * m.T_sem) * m.conf
+
+
+def test_riprap_labelled_grass_is_vetoed_and_no_zone_lands_on_it():
+    """The riprap case: ±0.12 m rocks (no step > step_m, PCA slope ~0) that semantics calls grass."""
+    from planner.zones import rank_zones, zone_candidates
+
+    rows, cols = 60, 80
+    h = np.zeros((rows, cols))
+    cls = np.ones((rows, cols))  # paved
+    rip = np.zeros((rows, cols), bool)
+    rip[:, 40:] = True
+    ii, jj = np.mgrid[0:rows, 0:cols]
+    h[rip] = np.where((ii + jj)[rip] % 2 == 0, 0.12, -0.12)
+    cls[rip] = 3  # the classifier's mistake: grass, τ = 0.9
+    c = cfg()
+    m = traversability_from_grid(_grid(h, cls), c)
+    assert (np.nanmax(m.slope[rip]) < 5.0) and (np.nanmax(np.abs(np.diff(h[:, 40:], axis=1))) <= c.step_m)
+    assert (_paper_blend_T(m, c)[:, 42:] >= 0.6).all()  # the old fusion made the riprap a candidate
+    assert (m.T_geo[rip] == 0).all() and (m.T[rip] == 0).all()
+    assert (m.T[:, :38] > 0.6).all()  # the paved side stays selectable
+    target = np.array([10.5, 7.5, 0.0])  # on the riprap's edge: the nearest zones would be on it
+    from perception.config import ZoneConfig
+
+    zc = ZoneConfig()
+    cands = zone_candidates(m, target[:2], zc)
+    assert len(cands) and (cands.x <= 40 * RES - zc.footprint_radius_m).all()
+    sel = rank_zones(m, target, zc)
+    assert sel.selected is not None and sel.selected.xyz[0] < 40 * RES - zc.footprint_radius_m
+
+
+def test_lawn_to_pavement_step_and_low_confidence_are_vetoed():
+    """A 0.65 m lawn-to-pavement step smeared into a 23° ramp (slope < s_hard, no step > step_m)."""
+    rows, cols = 30, 60
+    x = (np.arange(cols) + 0.5) * RES
+    ramp = np.clip((x - 7.0) / 1.5, 0, 1) * 0.65
+    h = np.broadcast_to(ramp, (rows, cols)).copy()
+    cls = np.where(x[None, :] < 7.75, 3, 1) * np.ones((rows, 1))
+    c = cfg()
+    m = traversability_from_grid(_grid(h, cls), c)
+    on_ramp = (x > 7.25) & (x < 8.25)
+    assert np.nanmax(m.slope[:, on_ramp]) < c.s_hard_deg and np.nanmax(np.abs(np.diff(ramp))) < c.step_m
+    assert (_paper_blend_T(m, c)[5:-5, on_ramp] >= 0.6).any()  # eq. 16 would have let it through
+    assert (m.T[:, on_ramp] == 0).all() and (m.T_geo[:, on_ramp] == 0).all()
+    # low-confidence depth certifies nothing, whatever the class
+    low = traversability_from_grid(_grid(np.zeros((20, 20)), np.ones((20, 20)), conf=0.3), c)
+    assert (low.T_geo == 0).all() and (low.T == 0).all()
+
+
+def test_semantics_never_lifts_T_above_geometry():
+    xyz, cls, conf = _random_scene(3, 3000, 5.0)
+    for alpha in (0.0, 0.5, 0.9):
+        m = traversability_map((xyz, cls, conf), cfg(alpha=alpha))
+        assert (m.T <= m.T_geo * m.conf + 1e-12).all()
+        assert ((m.T > 0.5) <= (m.T_geo > 0.5)).all()
+
+
+def test_zone_hook_refuses_footprints_geometry_does_not_certify():
+    """Whatever fills T (another fusion, a loaded map), planner.zones keeps geometry's veto."""
+    from dataclasses import replace
+
+    from perception.config import ZoneConfig
+    from planner.zones import zone_candidates
+    from zonemaps import make_map
+
+    m = make_map(np.full((40, 40), 0.95))
+    assert len(zone_candidates(m, np.array([5.0, 5.0]), ZoneConfig()))
+    T_geo = m.T_geo.copy()
+    T_geo[:, :] = 0.3  # geometry says no
+    T_geo[:, 30:] = 0.9
+    c = zone_candidates(replace(m, T_geo=T_geo), np.array([5.0, 5.0]), ZoneConfig())
+    assert len(c) and (c.x >= 30 * RES + 0.6).all()
