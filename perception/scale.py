@@ -498,7 +498,8 @@ def fit_relative_sim3(
         if not resolve_with_gravity or not have_att:
             why = "gravity resolution disabled" if not resolve_with_gravity else "no attitudes given"
             raise ScaleUnobservable(
-                f"the odometry does not measure altitude and the tilt cannot come from gravity ({why}): {obs.describe()}"
+                f"the odometry does not measure altitude and the tilt cannot come from gravity ({why}): "
+                f"{obs.describe()}"
             )
         g_v, gravity_spread = _gravity_in_recon(R_v, R_p)  # type: ignore[arg-type]
         log.info("odometry altitude unmeasured: tilt from gravity (attitude spread %.2f deg), scale and "

@@ -13,9 +13,10 @@ holds fewer than 3 known cells, or only collinear ones, has no defined plane: it
 and T_slope = 0 (conservative — such an isolated cell is no place to land).
 
 Geometric veto and fusion (issue 18).  Geometry's verdict is a certification
-(:func:`geometry_certified`: confident depth, slope below ``certify_slope_deg``, wheel-scale bumps below
-``max_bump_m``, no height step, and ``d_hard_m`` of clearance from height steps); the paper's weighted score ``S = w_s T_slope + w_r T_rough + w_c T_clear``
-only ranks certified cells: ``T_geo = (1 + S) / 2`` where certified, 0 elsewhere, so geometry
+(:func:`geometry_certified`: confident depth, slope below ``certify_slope_deg``, wheel-scale
+bumps below ``max_bump_m``, no height step, and ``d_hard_m`` of clearance from height steps);
+the paper's weighted score ``S = w_s T_slope + w_r T_rough + w_c T_clear`` only ranks certified
+cells: ``T_geo = (1 + S) / 2`` where certified, 0 elsewhere, so geometry
 alone calls a cell traversable (T > 0.5) exactly when it certifies it and S > 0.  The paper's S
 alone is no veto (a cell whose roughness score is 0 still reaches 0.7), and its k' roughness is
 none either: its 2 m window's height std also counts slope and the foot of a neighbouring wall

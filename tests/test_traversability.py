@@ -425,9 +425,10 @@ def test_zone_hook_refuses_footprints_geometry_does_not_certify():
     """Whatever fills T (another fusion, a loaded map), planner.zones keeps geometry's veto."""
     from dataclasses import replace
 
+    from zonemaps import make_map
+
     from perception.config import ZoneConfig
     from planner.zones import zone_candidates
-    from zonemaps import make_map
 
     m = make_map(np.full((40, 40), 0.95))
     assert len(zone_candidates(m, np.array([5.0, 5.0]), ZoneConfig()))
