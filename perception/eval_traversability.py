@@ -2,8 +2,8 @@
 
 Protocol (DESIGN.md): over the ground-truth cells *seen* by at least one frame, threshold T at
 0.5 and compare with the binary ``traversable`` label.  T > 0.5 is "traversable"; exactly 0.5 is
-not — it is what a τ = 0 class with perfect geometry scores at α = 0.5, and a tie must not
-override semantics that rule a cell out.  Metrics: mACC (mean of the per-class accuracies of the
+not — it is what a certified cell with a zero geometric score gets (T_geo = (1 + S) / 2), and a
+tie must not count as a pass.  Metrics: mACC (mean of the per-class accuracies of the
 two classes, i.e. balanced accuracy), aAcc (overall accuracy), ROC AUC of T against the label
 (rank / Mann–Whitney form, ties counted half) and the MSE of T against the label.
 Geometry-only is the same map with α = 1; fusion uses the map's α (or one given).  A seen cell
