@@ -385,3 +385,12 @@ def test_reconstruction_distorted_beyond_the_gps_noise_is_refused():
     warped[1:, :2, 3] = T_true[0, :2, 3] + np.cumsum(steps, axis=0)
     with pytest.raises(ScaleInconsistent, match="median residual at stride"):
         ground_scale(reconstruction_from(warped, random_sim(4)), frame_t, odo, camera())
+
+
+def test_scale_inconsistent_has_its_own_exit_code_and_is_a_refusal():
+    from perception.errors import EXIT_CODES, ScaleInconsistent, exit_code_for
+
+    exc = ScaleInconsistent("disagree")
+    assert isinstance(exc, ScaleUnobservable)  # the pipeline's scale refusal path catches it
+    assert exit_code_for(exc) == 23 and exit_code_for(ScaleUnobservable("hover")) == 20
+    assert sorted(EXIT_CODES.values()) == sorted(set(EXIT_CODES.values()))  # distinct codes
