@@ -18,8 +18,9 @@ Beyond the paper:
   (attitudes) and the scale and heading from a 2-D similarity of the horizontal displacements;
 * a quality guard: a fit with an inlier ratio below ``min_inlier_ratio``, fewer than
   ``min_inliers`` inlier displacements, an inlier residual RMS above ``max_residual_ratio`` of the
-  displacement RMS, a median residual at some stride beyond the kernel (drift or distortion
-  that noise does not explain), or a gravity check beyond ``max_gravity_check_deg`` raises
+  displacement RMS, a median residual at some stride beyond both the kernel and
+  ``MAX_STRIDE_DISTORTION`` of that stride's displacements (drift or distortion that noise does
+  not explain), or a gravity check beyond ``max_gravity_check_deg`` raises
   :class:`ScaleInconsistent` (the motion would fix the scale; the two disagree);
 * a residual report (RMS of ``‖ΔC_p − s R ΔC_v‖``, inlier ratio, per stride);
 * an observability guard: hover (platform extent small in absolute terms or against the
@@ -81,6 +82,10 @@ NOISE_FLOOR_M = 0.01
 #: The altitude is unmeasured when it spans less than NOISE_FLOOR_M and its noise is below this
 #: share of the horizontal noise (a real sensor is never that much quieter on one axis).
 UNMEASURED_NOISE_RATIO = 0.05
+
+#: A stride's median residual may exceed the white-noise kernel (GNSS errors are correlated over
+#: a strip) by up to this share of its median displacement before the fit counts as distorted.
+MAX_STRIDE_DISTORTION = 0.05
 
 _UP = np.array([0.0, 0.0, 1.0])
 
@@ -148,6 +153,7 @@ class ResidualReport:
     n_displacements: int
     rms_by_stride_m: dict[int, float]
     median_by_stride_m: dict[int, float]
+    median_displacement_by_stride_m: dict[int, float]
 
 
 @dataclass(frozen=True)
@@ -202,6 +208,8 @@ class ScaleFit:
                 "inlier_threshold_m": f(self.residuals.inlier_threshold_m),
                 "rms_by_stride_m": {str(k): f(v) for k, v in self.residuals.rms_by_stride_m.items()},
                 "median_by_stride_m": {str(k): f(v) for k, v in self.residuals.median_by_stride_m.items()},
+                "median_displacement_by_stride_m": {
+                    str(k): f(v) for k, v in self.residuals.median_displacement_by_stride_m.items()},
             },
             "time_offset": None if self.time_offset is None else {
                 "offset_s": f(self.time_offset.offset_s), "residual_m": f(self.time_offset.residual_m),
@@ -324,6 +332,10 @@ def residual_report(
         n_displacements=len(r),
         rms_by_stride_m={int(eta): float(np.sqrt(np.mean(r[labels == eta] ** 2))) for eta in np.unique(labels)},
         median_by_stride_m={int(eta): float(np.median(r[labels == eta])) for eta in np.unique(labels)},
+        median_displacement_by_stride_m={
+            int(eta): float(np.median(np.linalg.norm(dp[labels == eta][:, axes], axis=1)))
+            for eta in np.unique(labels)
+        },
     )
 
 
@@ -607,11 +619,15 @@ def _check_quality(
     if not ratio <= max_residual_ratio:
         failed.append(f"inlier residual RMS {report.rms_inliers_m:.3g} m is {ratio:.3f} of the displacement RMS "
                       f"{displacement_rms_m:.3g} m (> {max_residual_ratio:g})")
-    worst = max(report.median_by_stride_m.items(), key=lambda kv: kv[1], default=None)
-    if worst is not None and worst[1] > report.inlier_threshold_m:
-        failed.append(f"median residual at stride {worst[0]} is {worst[1]:.3g} m, beyond the noise kernel "
-                      f"{report.inlier_threshold_m:.3g} m (medians by stride: "
-                      + ", ".join(f"{k}: {v:.3g}" for k, v in report.median_by_stride_m.items()) + " m)")
+    for eta, med in report.median_by_stride_m.items():
+        moved = report.median_displacement_by_stride_m[eta]
+        if med > report.inlier_threshold_m and med > MAX_STRIDE_DISTORTION * moved:
+            failed.append(
+                f"median residual at stride {eta} is {med:.3g} m, beyond the noise kernel "
+                f"{report.inlier_threshold_m:.3g} m and {100 * med / moved:.0f} % of its median displacement "
+                f"{moved:.3g} m (> {100 * MAX_STRIDE_DISTORTION:g} %; medians by stride: "
+                + ", ".join(f"{k}: {v:.3g}" for k, v in report.median_by_stride_m.items()) + " m)")
+            break
     if gravity_deg is not None and gravity_deg > max_gravity_check_deg:
         what = "attitude spread about gravity" if gravity_resolved else "gravity check"
         failed.append(f"{what} {gravity_deg:.1f}° > {max_gravity_check_deg:g}°")

@@ -374,16 +374,15 @@ def test_gravity_check_off_is_refused():
 
 
 def test_reconstruction_distorted_beyond_the_gps_noise_is_refused():
-    """caliterra's failure mode: the images' scale drifts against the GPS's by tens of percent
-    (its per-line scales run 26..45 against one another)."""
+    """caliterra's failure mode: the images' scale drifts against the GPS's (there per-line scales
+    run 26..45); here step lengths double along the flight, which no similarity explains."""
     from perception.errors import ScaleInconsistent
 
     odo, frame_t, T_true = _gps_flight(noise_m=1.5, seed=4)
+    grow = 1.0 + np.linspace(0.0, 1.0, len(T_true))[1:, None]
     warped = T_true.copy()
-    grow = 1.0 + np.linspace(0.0, 1.0, len(warped))[:, None]  # step lengths double along the flight
-    steps = np.diff(T_true[:, :2, 3], axis=0) * grow[1:]
-    warped[1:, :2, 3] = T_true[0, :2, 3] + np.cumsum(steps, axis=0)
-    with pytest.raises(ScaleInconsistent, match="median residual at stride"):
+    warped[1:, :2, 3] = T_true[0, :2, 3] + np.cumsum(np.diff(T_true[:, :2, 3], axis=0) * grow, axis=0)
+    with pytest.raises(ScaleInconsistent, match="median residual at stride 8 .* of its median displacement"):
         ground_scale(reconstruction_from(warped, random_sim(4)), frame_t, odo, camera())
 
 
