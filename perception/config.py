@@ -63,7 +63,17 @@ class ScaleConfig(_Section):
 
     strides: tuple[int, ...] = Field((1, 2, 4, 8), description="displacement strides η (frames)")
     robust: bool = Field(True, description="IRLS with a Cauchy weight instead of plain Umeyama")
-    robust_scale_m: Pos = Field(0.3, description="Cauchy kernel width for displacement residuals (m)")
+    robust_scale_m: Pos | None = Field(
+        None, description="Cauchy kernel width for displacement residuals (m); null: sized from the odometry noise")
+    kernel_noise_factor: Pos = Field(
+        2.0, description="automatic kernel width = this × the displacement residual the odometry noise explains")
+    min_kernel_m: Pos = Field(0.1, description="floor of the automatic kernel width (reconstruction noise) (m)")
+    min_inlier_ratio: Unit = Field(0.5, description="refuse the fit when fewer displacements are inliers")
+    min_inliers: Annotated[int, Field(ge=3)] = Field(12, description="refuse the fit with fewer inlier displacements")
+    max_residual_ratio: Pos = Field(
+        0.25, description="refuse when the inlier residual RMS exceeds this share of the displacement RMS")
+    max_gravity_check_deg: Pos = Field(
+        10.0, description="refuse when the fitted rotation tilts the reconstruction's gravity further (deg)")
     min_displacement_m: Pos = Field(2.0, description="total platform path needed for observable scale (m)")
     min_noise_ratio: Pos = Field(10.0, description="path length must exceed odometry noise by this factor")
     estimate_time_offset: bool = Field(False, description="estimate a constant odometry clock offset")
@@ -118,10 +128,14 @@ class TraversabilityConfig(_Section):
     d_soft_m: Pos = Field(1.5, description="clearance above which T_clear = 1 (m)")
     d_hard_m: NonNeg = Field(0.5, description="clearance below which T_clear = 0 (m)")
     step_m: Pos = Field(0.25, description="height step between neighbours that makes a cell a hazard (m)")
+    certify_slope_deg: Pos = Field(15.0, description="steepest slope geometry certifies for a landing footprint (deg)")
+    max_bump_m: Pos = Field(
+        0.08, description="wheel-scale roughness: largest |h - 3x3 mean| geometry certifies (m)")
+    min_geo_conf: Unit = Field(0.5, description="depth confidence below which geometry certifies nothing")
     w_s: Unit = Field(0.4, description="weight of T_slope in T_geo")
     w_r: Unit = Field(0.3, description="weight of T_rough in T_geo")
     w_c: Unit = Field(0.3, description="weight of T_clear in T_geo")
-    alpha: Unit = Field(0.5, description="α: geometry weight in T = (α T_geo + (1-α) T_sem) p_conf")
+    alpha: Unit = Field(0.5, description="α: T = T_geo · T_sem^(1-α) · p_conf (1: geometry alone)")
     tau: dict[int, Unit] = Field(default_factory=_default_tau, description="τ: semantic compatibility per class id")
     obstacle_classes: tuple[int, ...] = Field(
         (5, 6, 7, 8, 9, 10), description="classes that occupy a cell for clearance"

@@ -22,6 +22,7 @@ from perception.traversability import (  # noqa: E402
     ramp_down,
     ramp_up,
     smallest_eigenvector_sym3,
+    traversability_from_grid,
     traversability_map,
     with_alpha,
 )
@@ -151,7 +152,9 @@ def test_tilted_plane_gives_its_slope_everywhere(ax, ay):
     steep = expected > 25.0  # every cell a hazard: clearance 0 everywhere, else nothing occupied
     np.testing.assert_array_equal(m.clearance, np.zeros(m.shape) if steep else np.full(m.shape, np.inf))
     t_rough = float(ramp_down(m.roughness[6, 7], 0.03, 0.1))
-    assert m.T_geo[6, 7] == pytest.approx(0.4 * t_slope + 0.3 * t_rough + (0.0 if steep else 0.3))
+    score = 0.4 * t_slope + 0.3 * t_rough + (0.0 if steep else 0.3)
+    certified = expected <= 15.0  # certify_slope_deg
+    assert m.T_geo[6, 7] == pytest.approx(0.5 * (1.0 + score) if certified else 0.0)  # too steep: vetoed
 
 
 def test_plane_with_hole_ignores_empty_cells():
@@ -175,9 +178,8 @@ def test_collinear_neighbourhood_has_no_slope():
     xyz, cls = grid_points_at_centres(1, 8, lambda x, y: 0.1 * x)
     m = traversability_map((xyz, cls), cfg(), window=(0.0, 0.0, 1, 8))
     assert np.isnan(m.slope).all()
-    # T_slope = 0 (conservative), roughness of a gentle ramp and infinite clearance remain.
-    expected = 0.3 * ramp_down(m.roughness, 0.03, 0.10) + 0.3
-    np.testing.assert_allclose(m.T_geo, expected)
+    # no plane, so geometry certifies nothing: vetoed (T_slope = 0 alone would have left 0.3 + ...)
+    np.testing.assert_array_equal(m.T_geo, 0.0)
 
 
 def test_smallest_eigenvector_matches_lapack():
@@ -212,8 +214,9 @@ def test_step_gives_roughness_and_clearance():
     t_clear = np.clip((expected - 0.5) / 1.0, 0, 1)
     t_slope = ramp_down(m.slope[4], 10.0, 25.0)
     t_rough = ramp_down(m.roughness[4], 0.03, 0.10)
-    np.testing.assert_allclose(m.T_geo[4], 0.4 * t_slope + 0.3 * t_rough + 0.3 * t_clear)
-    assert m.T_geo[4, 9] < 0.4 and m.T_geo[4, 0] > m.T_geo[4, 5]
+    certified = expected >= 0.5  # d_hard_m from the step's hazard columns
+    np.testing.assert_allclose(m.T_geo[4], np.where(certified, 0.5 * (1 + 0.4 * t_slope + 0.3 * t_rough + 0.3 * t_clear), 0))
+    assert m.T_geo[4, 9] == 0.0 and m.T_geo[4, 8] == 0.0 and m.T_geo[4, 0] > m.T_geo[4, 5] > 0.5
 
 
 def test_small_step_is_no_hazard():
@@ -245,7 +248,8 @@ def test_ramps_and_fusion():
     m = traversability_map((xyz, cls, conf), c)
     tau = np.array([c.tau[i] for i in range(11)])
     np.testing.assert_allclose(m.T_sem[m.known], tau[m.class_id[m.known]])
-    np.testing.assert_allclose(m.T, np.where(m.known, (0.3 * m.T_geo + 0.7 * m.T_sem) * m.conf, 0.0))  # eq. 16
+    np.testing.assert_allclose(m.T, np.where(m.known, m.T_geo * m.T_sem ** 0.7 * m.conf, 0.0))
+    assert (m.T <= m.T_geo * m.conf + 1e-12).all()  # semantics never lifts T above geometry
     np.testing.assert_allclose(with_alpha(m, 0.3), m.T)
     np.testing.assert_allclose(with_alpha(m, 1.0), m.T_geo * m.conf)
     assert ((m.T >= 0) & (m.T <= 1)).all()
@@ -258,8 +262,7 @@ def test_single_cell_cloud():
     assert (m.x0, m.y0) == (1.0, 2.0)
     assert m.height[0, 0] == pytest.approx(6.0) and m.class_id[0, 0] == 2 and m.conf[0, 0] == pytest.approx(0.7)
     assert np.isnan(m.slope[0, 0]) and m.roughness[0, 0] == 0.0 and np.isinf(m.clearance[0, 0])
-    assert m.T_geo[0, 0] == pytest.approx(0.6)  # T_slope 0 (no plane), T_rough 1, T_clear 1
-    assert m.T[0, 0] == pytest.approx((0.5 * 0.6 + 0.5 * 0.8) * 0.7)
+    assert m.T_geo[0, 0] == 0.0 and m.T[0, 0] == 0.0  # no plane: geometry certifies nothing
 
 
 # --- fast == per-cell reference ---------------------------------------------------------------------
@@ -345,3 +348,92 @@ def test_render_traversability_pngs(tmp_path):
     assert sorted(paths) == ["T", "T_geo", "T_sem"]
     for p in paths.values():
         assert cv2.imread(str(p)) is not None
+
+
+# --- geometric veto (issue 18): semantics can never make rough or stepped ground selectable ---------
+
+def _grid(height: np.ndarray, cls: np.ndarray, conf: float | np.ndarray = 1.0):
+    from perception.bev import BevGrid
+
+    shape = height.shape
+    return BevGrid(0.0, 0.0, RES, np.ones(shape, np.int64), height.astype(np.float64), cls.astype(np.uint8),
+                   np.broadcast_to(np.asarray(conf, np.float64), shape).copy())
+
+
+def _paper_blend_T(m, c):
+    """What eq. 16 (α T_geo + (1 − α) τ) p_conf with the paper's weighted T_geo gave on this map."""
+    S = (c.w_s * ramp_down(m.slope, c.s_soft_deg, c.s_hard_deg) + c.w_r * ramp_down(m.roughness, c.sigma_soft_m, c.sigma_hard_m)
+         + c.w_c * np.nan_to_num(np.clip((m.clearance - c.d_hard_m) / (c.d_soft_m - c.d_hard_m), 0, 1), nan=1.0))
+    return (c.alpha * S + (1 - c.alpha) * m.T_sem) * m.conf
+
+
+def test_riprap_labelled_grass_is_vetoed_and_no_zone_lands_on_it():
+    """The riprap case: ±0.12 m rocks (no step > step_m, PCA slope ~0) that semantics calls grass."""
+    from planner.zones import rank_zones, zone_candidates
+
+    rows, cols = 60, 80
+    h = np.zeros((rows, cols))
+    cls = np.ones((rows, cols))  # paved
+    rip = np.zeros((rows, cols), bool)
+    rip[:, 40:] = True
+    ii, jj = np.mgrid[0:rows, 0:cols]
+    h[rip] = np.where((ii + jj)[rip] % 2 == 0, 0.12, -0.12)
+    cls[rip] = 3  # the classifier's mistake: grass, τ = 0.9
+    c = cfg()
+    m = traversability_from_grid(_grid(h, cls), c)
+    assert (np.nanmax(m.slope[rip]) < 5.0) and (np.nanmax(np.abs(np.diff(h[:, 40:], axis=1))) <= c.step_m)
+    assert (_paper_blend_T(m, c)[:, 42:] >= 0.6).all()  # the old fusion made the riprap a candidate
+    assert (m.T_geo[rip] == 0).all() and (m.T[rip] == 0).all()
+    assert (m.T[:, :38] > 0.6).all()  # the paved side stays selectable
+    target = np.array([10.5, 7.5, 0.0])  # on the riprap's edge: the nearest zones would be on it
+    from perception.config import ZoneConfig
+
+    zc = ZoneConfig()
+    cands = zone_candidates(m, target[:2], zc)
+    assert len(cands) and (cands.x <= 40 * RES - zc.footprint_radius_m).all()
+    sel = rank_zones(m, target, zc)
+    assert sel.selected is not None and sel.selected.xyz[0] < 40 * RES - zc.footprint_radius_m
+
+
+def test_lawn_to_pavement_step_and_low_confidence_are_vetoed():
+    """A 0.65 m lawn-to-pavement step smeared into a 23° ramp (slope < s_hard, no step > step_m)."""
+    rows, cols = 30, 60
+    x = (np.arange(cols) + 0.5) * RES
+    ramp = np.clip((x - 7.0) / 1.5, 0, 1) * 0.65
+    h = np.broadcast_to(ramp, (rows, cols)).copy()
+    cls = np.where(x[None, :] < 7.75, 3, 1) * np.ones((rows, 1))
+    c = cfg()
+    m = traversability_from_grid(_grid(h, cls), c)
+    on_ramp = (x > 7.25) & (x < 8.25)
+    assert np.nanmax(m.slope[:, on_ramp]) < c.s_hard_deg and np.nanmax(np.abs(np.diff(ramp))) < c.step_m
+    assert (_paper_blend_T(m, c)[5:-5, on_ramp] >= 0.6).any()  # eq. 16 would have let it through
+    assert (m.T[:, on_ramp] == 0).all() and (m.T_geo[:, on_ramp] == 0).all()
+    # low-confidence depth certifies nothing, whatever the class
+    low = traversability_from_grid(_grid(np.zeros((20, 20)), np.ones((20, 20)), conf=0.3), c)
+    assert (low.T_geo == 0).all() and (low.T == 0).all()
+
+
+def test_semantics_never_lifts_T_above_geometry():
+    xyz, cls, conf = _random_scene(3, 3000, 5.0)
+    for alpha in (0.0, 0.5, 0.9):
+        m = traversability_map((xyz, cls, conf), cfg(alpha=alpha))
+        assert (m.T <= m.T_geo * m.conf + 1e-12).all()
+        assert ((m.T > 0.5) <= (m.T_geo > 0.5)).all()
+
+
+def test_zone_hook_refuses_footprints_geometry_does_not_certify():
+    """Whatever fills T (another fusion, a loaded map), planner.zones keeps geometry's veto."""
+    from dataclasses import replace
+
+    from zonemaps import make_map
+
+    from perception.config import ZoneConfig
+    from planner.zones import zone_candidates
+
+    m = make_map(np.full((40, 40), 0.95))
+    assert len(zone_candidates(m, np.array([5.0, 5.0]), ZoneConfig()))
+    T_geo = m.T_geo.copy()
+    T_geo[:, :] = 0.3  # geometry says no
+    T_geo[:, 30:] = 0.9
+    c = zone_candidates(replace(m, T_geo=T_geo), np.array([5.0, 5.0]), ZoneConfig())
+    assert len(c) and (c.x >= 30 * RES + 0.6).all()
