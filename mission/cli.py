@@ -14,20 +14,56 @@ import argparse
 import importlib
 import logging
 import pkgutil
+import re
 import sys
 
 from perception.errors import DropzoneError, exit_code_for
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "DropzoneParser"]
 
 log = logging.getLogger("dropzone")
+
+#: A negative number or a comma-separated list of numbers starting with one (``-7.47,-14.31``):
+#: an option's value, never an option name.
+_NEGATIVE_VALUE = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?(,[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?)*$")
+
+
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Help that shows every option's default, except where there is none to show.
+
+    Unlike :class:`argparse.ArgumentDefaultsHelpFormatter` it leaves out ``None`` and the
+    ``False`` of a flag, and help texts that already name their default.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or default is None or default is argparse.SUPPRESS or default is False
+                or isinstance(action, argparse._HelpAction | argparse._VersionAction)):
+            return action.help
+        return f"{text} (default: %(default)s)"
+
+
+class DropzoneParser(argparse.ArgumentParser):
+    """``ArgumentParser`` that reads ``--target -7.47,-14.31`` as a value and shows defaults in help.
+
+    argparse takes any token that starts with ``-`` and is not a plain number for an option, so a
+    coordinate list with a leading minus would be refused; ours has no option that looks like a
+    number, so such a token is always a value.  Sub-parsers inherit the class (argparse creates them
+    with ``type(self)``).
+    """
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        kwargs.setdefault("formatter_class", _DefaultsFormatter)
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        self._negative_number_matcher = _NEGATIVE_VALUE
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Parser with every sub-command module found in :mod:`mission.commands`."""
     import mission.commands as commands
 
-    parser = argparse.ArgumentParser(prog="dropzone", description=__doc__.splitlines()[0])
+    parser = DropzoneParser(prog="dropzone", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)

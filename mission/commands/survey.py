@@ -44,9 +44,12 @@ def run(args: argparse.Namespace) -> int:
 
     from mission.pipeline import run_survey
 
-    result = run_survey(args.bundle, args.out, cfg, oracle=args.oracle, progress=progress, target_xyz=args.target)
-    for bar in bars.values():
-        bar.close()
+    try:
+        result = run_survey(args.bundle, args.out, cfg, oracle=args.oracle, progress=progress, target_xyz=args.target)
+    finally:
+        # Closed before the CLI prints an error line, so that line starts on a line of its own.
+        for bar in bars.values():
+            bar.close()
     summary = {k: result.report.get(k) for k in ("stopped_after", "selected_zone", "timings_s")}
     print(json.dumps(summary, indent=2))
     print(f"report: {result.out_dir / 'report.json'}")
