@@ -3,6 +3,10 @@
 Each known cell centre ``(x, y, h)`` is projected into every frame; the frame where it lands
 nearest the image centre gives its colour (bilinear), so seams fall between frames, not inside
 them.  No occlusion test: from a nadir camera the nearest-to-centre view is the least occluded.
+
+Memory: O(known cells) for the colours and distances plus one frame at a time; pixels are
+sampled in tiles of at most :data:`REMAP_TILE` points, so any map size works (``cv2.remap``
+refuses maps with a side of 32768 or more).
 """
 
 from __future__ import annotations
@@ -13,13 +17,37 @@ import numpy as np
 from perception.geometry import pose_inverse
 from perception.types import TERRAIN_CLASSES
 
-__all__ = ["ortho_mosaic", "CLASS_COLOURS", "semantic_map_rgb", "legend"]
+__all__ = ["ortho_mosaic", "CLASS_COLOURS", "semantic_map_rgb", "legend", "sample_bilinear", "REMAP_TILE"]
+
+#: Points per ``cv2.remap`` call, laid out as (REMAP_TILE // _TILE_COLS, _TILE_COLS): both sides
+#: stay far below OpenCV's limit of 32767 and the temporaries stay small.
+_TILE_COLS = 1024
+REMAP_TILE = 256 * _TILE_COLS
 
 #: RGB colour per terrain class id, for maps and legends.
 CLASS_COLOURS: dict[int, tuple[int, int, int]] = {
     0: (60, 60, 60), 1: (170, 170, 170), 2: (160, 110, 60), 3: (90, 180, 70), 4: (200, 190, 150),
     5: (120, 100, 90), 6: (40, 90, 200), 7: (20, 110, 30), 8: (200, 60, 60), 9: (240, 160, 0), 10: (255, 0, 255),
 }
+
+
+def sample_bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``img`` (H, W[, C]) sampled at pixel coordinates ``u`` (x), ``v`` (y), each (n,): (n[, C]) float32.
+
+    Bilinear, points outside the image read 0; any n (tiled, see :data:`REMAP_TILE`).
+    """
+    n = len(u)
+    out = np.zeros((n, *img.shape[2:]), np.float32)
+    for a in range(0, n, REMAP_TILE):
+        b = min(n, a + REMAP_TILE)
+        rows = -(-(b - a) // _TILE_COLS)
+        mx = np.zeros(rows * _TILE_COLS, np.float32)
+        my = np.zeros(rows * _TILE_COLS, np.float32)
+        mx[: b - a], my[: b - a] = u[a:b], v[a:b]
+        tile = cv2.remap(img, mx.reshape(rows, _TILE_COLS), my.reshape(rows, _TILE_COLS), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out[a:b] = tile.reshape(rows * _TILE_COLS, *img.shape[2:])[: b - a]
+    return out
 
 
 def ortho_mosaic(
@@ -49,10 +77,7 @@ def ortho_mosaic(
         better = inside & (d < best_d)
         if not np.any(better):
             continue
-        mx = u[better].astype(np.float32).reshape(-1, 1)
-        my = v[better].astype(np.float32).reshape(-1, 1)
-        sampled = cv2.remap(img, mx, my, cv2.INTER_LINEAR).reshape(-1, 3)
-        colour[better] = sampled
+        colour[better] = sample_bilinear(img, u[better], v[better]).reshape(-1, 3)
         best_d[better] = d[better]
     out = np.zeros((rows, cols, 3), np.uint8)
     out[sel] = np.clip(colour, 0, 255).astype(np.uint8)
