@@ -29,7 +29,7 @@ def per_frame_baseline(backend: ClassicalBackend, images: list[np.ndarray]) -> i
     regions = 0
     p = backend.params
     for img in images:
-        small = working_image(img, p.working_scale)
+        small = working_image(img, p.scale_for(*img.shape[:2]))
         props = p.proposer(small)
         labels = np.full(small.shape[:2], -1, np.int32)
         for k, m in enumerate(props.masks):

@@ -23,6 +23,7 @@ from perception.groundtruth import read_depth, read_label, read_poses_csv, read_
 from perception.segmentation.lifting import lift_segmentation
 from perception.segmentation.registry import segment
 from perception.segmentation.targets import entrance_target
+from perception.resample import resize_nearest
 from perception.types import Reconstruction
 
 
@@ -38,7 +39,7 @@ def evaluate_bundle(root: Path, cfg: SegmentationConfig, with_recon: bool = True
     t0, c0 = time.perf_counter(), time.process_time()
     seg = segment(frames, cfg, recon=recon if with_recon else None)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    pred = seg.class_maps()
+    pred = resize_nearest(seg.class_maps(), *labels.shape[1:])  # maps are at the working resolution
     terrain = read_terrain(gt / "terrain.npz")
     reg, cell = region_ids(labels, depth, K, T, terrain.class_id, terrain.x0, terrain.y0, terrain.res)
     lifted = lift_segmentation(recon, seg, cfg.voxel_m)
@@ -49,7 +50,7 @@ def evaluate_bundle(root: Path, cfg: SegmentationConfig, with_recon: bool = True
         "bundle": root.name,
         "miou": mean_iou(pred, labels),
         "iou": {int(k): round(v, 3) for k, v in per_class_iou(pred, labels).items()},
-        "id_consistency": id_consistency(seg.instance_maps[:, ::4, ::4], reg, cell),
+        "id_consistency": id_consistency(resize_nearest(seg.instance_maps, *labels.shape[1:])[:, ::4, ::4], reg, cell),
         "keyframe_ratio": seg.keyframe_ratio,
         "entrance_error_m": err,
         "entrance_error_xy_m": None if ent is None else float(np.linalg.norm(ent.xyz[:2] - truth_ent[:2])),

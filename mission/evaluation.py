@@ -17,6 +17,7 @@ from perception.eval_traversability import evaluate_traversability, seen_cells
 from perception.evaluate import METRIC_GROUPS, EvalInputs, MetricGroup, MetricValue, evaluate
 from perception.groundtruth import read_depth, read_label, read_poses_csv, read_scene, read_terrain
 from perception.maps_io import load_maps_npz
+from perception.resample import resize_nearest
 from planner.zone_metrics import zone_group
 
 __all__ = ["ALL_GROUPS", "evaluate_all", "depth_group", "segmentation_group", "traversability_group"]
@@ -63,6 +64,8 @@ def segmentation_group(inputs: EvalInputs) -> dict[str, MetricValue]:
         idx, classes, instances = seg["frame_indices"], seg["class_maps"], seg["instance_maps"]
         out["keyframe_ratio"] = keyframe_ratio(len(seg["keyframes"]), int(seg["n_frames"]))
     labels = np.stack([read_label(gt / "labels" / f"{int(i):06d}.png") for i in idx])
+    if classes.shape[1:] != labels.shape[1:]:  # maps are kept at the segmentation's working resolution
+        classes, instances = (resize_nearest(m, *labels.shape[1:]) for m in (classes, instances))
     out["miou"] = mean_iou(classes, labels)
     depth_dir, camera = gt / "depth", gt.parent / "camera.json"
     if depth_dir.is_dir() and camera.is_file() and (gt / "terrain.npz").is_file():

@@ -8,8 +8,9 @@ the prediction has confidence ≥ ``conf_threshold`` and both depths are positiv
 * ``depth_conf_coverage`` = those pixels / pixels with valid ground truth
 
 Stacks are (N, H, W) in metres, z along the optical axis (the predicted depth must already be
-metric: the pipeline scales it).  A metric that cannot be computed (no confident pixel) is None.
-Pure numpy; no I/O.
+metric: the pipeline scales it).  A prediction held below the truth's resolution (backends keep
+depth at the resolution they compute it at) is compared at the truth's pixels, nearest-neighbour
+upsampled.  A metric that cannot be computed (no confident pixel) is None.  Pure numpy; no I/O.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from perception.errors import InputError
+from perception.resample import resize_nearest
 
 __all__ = ["depth_metrics", "CONF_THRESHOLD"]
 
@@ -31,6 +33,9 @@ def depth_metrics(depth_pred: np.ndarray, depth_conf: np.ndarray, depth_gt: np.n
     gt = np.asarray(depth_gt, dtype=np.float64)
     if pred.ndim == 2:
         pred, conf, gt = pred[None], conf[None], gt[None]
+    if pred.ndim == 3 and gt.ndim == 3 and pred.shape == conf.shape and len(pred) == len(gt) \
+            and pred.shape[1:] != gt.shape[1:]:
+        pred, conf = (resize_nearest(a, *gt.shape[1:]) for a in (pred, conf))
     if pred.ndim != 3 or pred.shape != conf.shape or pred.shape != gt.shape:
         raise InputError(f"depth metrics need (N, H, W) stacks of one shape, got pred {np.shape(depth_pred)}, "
                          f"conf {np.shape(depth_conf)}, gt {np.shape(depth_gt)}")

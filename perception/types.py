@@ -166,7 +166,8 @@ class Odometry:
 class Reconstruction:
     """Multi-view reconstruction, at arbitrary scale unless ``metric``.
 
-    ``T_wc`` (N, 4, 4) camera-to-world; ``K`` (N, 3, 3); ``depth`` (N, H, W) float32 along the
+    ``T_wc`` (N, 4, 4) camera-to-world; ``K`` (N, 3, 3) in pixels of the depth maps, which a
+    backend may hold below the frames' resolution; ``depth`` (N, H, W) float32 along the
     optical axis (0 = none); ``depth_conf`` (N, H, W) float32 in [0, 1]; ``frame_indices`` (N,)
     bundle frame index of each entry; ``registered`` (N,) bool (poses of unregistered frames are
     meaningless and their depth is 0).

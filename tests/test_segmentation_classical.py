@@ -84,6 +84,21 @@ def test_ids_stable_under_camera_motion(tiny_classifier) -> None:
     assert res.class_maps().shape == (8, 96, 128)
 
 
+def test_working_resolution_is_bounded_whatever_the_frame_size(tiny_classifier) -> None:
+    p = ClassicalParams()
+    assert p.scale_for(480, 640) == 0.5  # 320 x 240: the working scale itself
+    assert p.scale_for(960, 1280) == pytest.approx(0.25)  # capped at max_working_px
+    assert p.scale_for(3000, 4000) * 4000 == pytest.approx(320)
+    frames = _frames(_canvas(), 3, 3)
+    be = ClassicalBackend(SegmentationConfig(), ClassicalParams(working_scale=1.0, max_working_px=48 * 64,
+                                                                proposer=RegionProposer(scale=200, min_size=20)),
+                          classifier=tiny_classifier)
+    res = be.segment(frames)
+    assert res.instance_maps.shape == (3, 48, 64) and res.class_maps().shape == (3, 48, 64)
+    with pytest.raises(InputError, match="max_working_px"):
+        ClassicalParams(max_working_px=10)
+
+
 def test_backend_rejects_mixed_sizes(tiny_classifier) -> None:
     be = ClassicalBackend(SegmentationConfig(), classifier=tiny_classifier)
     frames = [Frame(0, 0.0, np.zeros((32, 32, 3), np.uint8)), Frame(1, 1.0, np.zeros((32, 40, 3), np.uint8))]

@@ -78,6 +78,28 @@ def test_uncovered_pixels_are_unknown_and_voxels_bound_points() -> None:
     assert (c.class_id[c.instance_id == -1] == 0).all()
 
 
+def test_maps_at_another_resolution_than_depth_label_the_pixels_they_cover() -> None:
+    # depth 8 x 12 (as a reconstruction keeps it), maps 4 x 6 (the segmentation's working size)
+    prim = np.full((1, 4, 6), 0)
+    prim[0, :, 3:] = 1
+    depth = np.full((1, 8, 12), 5.0, np.float32)
+    lifted = lift_segmentation(_recon(depth, np.ones_like(depth)), _seg(prim, np.full_like(prim, -1), _probs()),
+                               voxel_m=0.01, stride=1)
+    c = lifted.cloud
+    assert len(c) == 96
+    u = np.round((c.xyz[:, 0] / 5.0) * 10 + 11 / 2).astype(int)  # depth pixel column
+    assert (c.instance_id[u < 6] == 0).all() and (c.instance_id[u >= 6] == 1).all()
+
+
+def test_default_stride_bounds_points_per_frame() -> None:
+    prim = np.zeros((2, 6, 8))
+    depth = np.full((2, 60, 80), 5.0, np.float32)
+    seg = _seg(prim, np.full_like(prim, -1), _probs())
+    lifted = lift_segmentation(_recon(depth, np.ones_like(depth)), seg, voxel_m=0.001, max_points_per_frame=1200)
+    assert lifted.points_in == 2 * 30 * 40  # stride 2: 1200 points per frame
+    assert lift_segmentation(_recon(depth, np.ones_like(depth)), seg, voxel_m=0.001).points_in == 2 * 60 * 80
+
+
 def test_lifting_bad_input() -> None:
     depth = np.ones((1, 4, 4), np.float32)
     seg = _seg(np.zeros((1, 4, 4)), np.full((1, 4, 4), -1), _probs())
@@ -85,8 +107,8 @@ def test_lifting_bad_input() -> None:
         lift_segmentation(_recon(depth, depth, metric=False), seg, 0.1)
     with pytest.raises(InputError, match="no registered"):
         lift_segmentation(_recon(np.zeros_like(depth), depth), seg, 0.1)
-    with pytest.raises(InputError, match="maps"):
-        lift_segmentation(_recon(np.ones((1, 5, 5), np.float32), np.ones((1, 5, 5), np.float32)), seg, 0.1)
+    with pytest.raises(InputError, match="aspect"):
+        lift_segmentation(_recon(np.ones((1, 4, 8), np.float32), np.ones((1, 4, 8), np.float32)), seg, 0.1)
     with pytest.raises(InputError, match="class probabilities"):
         _seg(np.full((1, 4, 4), 5), np.full((1, 4, 4), -1), _probs())
 

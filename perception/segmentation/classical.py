@@ -1,13 +1,18 @@
 """The ``classical`` segmentation backend: CPU only, no downloaded weights.
 
-Frames are processed at ``working_scale`` of their size: graph-based colour regions
+Frames are processed at ``working_scale`` of their size, but at most ``max_working_px`` pixels
+(:meth:`ClassicalParams.scale_for`): graph-based colour regions
 (:mod:`~perception.segmentation.proposals`) are the proposals, DIS optical flow with
 forward–backward consistency (:mod:`~perception.segmentation.flow`) carries the instances from
 frame to frame, and :mod:`~perception.segmentation.discovery` decides keyframes and new
 instances.  Each instance's class probabilities are the pixel-weighted mean of the terrain
 classifier's output over the keyframes where it is visible.  When a metric reconstruction is
 given, the classifier also sees each region's height above the local ground
-(:mod:`~perception.segmentation.height_cues`).  Maps are returned at full size.
+(:mod:`~perception.segmentation.height_cues`).  Maps are returned at the working resolution.
+
+Memory and time per frame are bounded by ``max_working_px``, whatever the frames' size: the
+working images, the label layers (N, 2, h, w) int32 and one keyframe's proposal masks
+(M, h, w) bool are all at the working resolution; height cues are cached for keyframes only.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from perception.errors import InputError
 from perception.segmentation.discovery import Discovery, DiscoveryParams, Proposer, discover
 from perception.segmentation.flow import ChainedFlowPropagator
 from perception.segmentation.height_cues import HeightCueParams, HeightCues, recon_height_cues
-from perception.segmentation.masks import Proposals, resize_labels
+from perception.segmentation.masks import Proposals
 from perception.segmentation.proposals import RegionProposer
 from perception.segmentation.result import N_CLASSES, SegmentationResult
 from perception.segmentation.terrain_classifier import TerrainClassifier, load_classifier
@@ -55,12 +60,20 @@ class ClassicalParams:
     height: HeightCueParams = field(default_factory=HeightCueParams)
     #: class maps give unexplained pixels this close (processed pixels) to an instance its class
     fill_radius_px: float = 16.0
+    #: upper bound on the working image's pixels (320 x 240): bounds time and memory per frame
+    max_working_px: int = 320 * 240
 
     def __post_init__(self) -> None:
         if not 0.05 <= self.working_scale <= 1.0:
             raise InputError(f"classical segmentation: working_scale must be in [0.05, 1], got {self.working_scale}")
+        if self.max_working_px < 64:
+            raise InputError(f"classical segmentation: max_working_px must be >= 64, got {self.max_working_px}")
         if self.fill_radius_px < 0:
             raise InputError(f"classical segmentation: fill_radius_px must be >= 0, got {self.fill_radius_px}")
+
+    def scale_for(self, height: int, width: int) -> float:
+        """Working scale of (height, width) frames: ``working_scale``, lowered to fit ``max_working_px``."""
+        return min(self.working_scale, (self.max_working_px / float(height * width)) ** 0.5)
 
 
 def working_image(image: np.ndarray, scale: float) -> np.ndarray:
@@ -118,7 +131,7 @@ class ClassicalBackend:
         height cues to the classifier, frames it lacks are classified by colour alone."""
         H, W = frame_size(frames)
         p = self.params
-        small = [working_image(f.image, p.working_scale) for f in frames]
+        small = [working_image(f.image, p.scale_for(H, W)) for f in frames]
         hw = small[0].shape[:2]
         min_conf = self.config.min_depth_conf
         cache: dict[int, HeightCues | None] = {}
@@ -139,9 +152,7 @@ class ClassicalBackend:
         prop = ChainedFlowPropagator(p.flow_preset, p.fb_max_err_px)
         disc = discover(small, p.proposer, prop, self.discovery_params(), progress, len(small), propose_at)
         probs = instance_class_probs(disc, small, self.classifier, cues)
-        full = resize_labels(disc.layers, H, W)
         return SegmentationResult(
-            np.ascontiguousarray(full[:, 0]), np.ascontiguousarray(full[:, 1]), probs, disc.keyframes,
-            disc.uncovered_ratio, np.array([f.index for f in frames], np.int64), self.name,
-            p.fill_radius_px / p.working_scale,
+            np.ascontiguousarray(disc.layers[:, 0]), np.ascontiguousarray(disc.layers[:, 1]), probs, disc.keyframes,
+            disc.uncovered_ratio, np.array([f.index for f in frames], np.int64), self.name, p.fill_radius_px,
         )

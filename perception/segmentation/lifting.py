@@ -5,6 +5,10 @@ a *composite* overlap label when two do (class probabilities averaged, so both h
 their scores; instance id ``composite_id(a, b)``), and none (class unknown, instance -1)
 otherwise.  Per-point confidence is the reconstruction's depth confidence.  Points are reduced
 per voxel frame by frame, so memory is bounded by the number of occupied voxels, not frames.
+
+Depth and segmentation maps may have different resolutions (each stage keeps its own): every
+depth pixel reads the map pixel covering it.  Each frame gives at most ``max_points_per_frame``
+points (the depth is strided to fit), so time per frame is bounded whatever the frames' size.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import numpy as np
 
 from perception.cloud import unproject_depth
 from perception.errors import InputError
+from perception.resample import sample_index
 from perception.segmentation.result import N_CLASSES, UNKNOWN, SegmentationResult
 from perception.types import Reconstruction, SemanticCloud
 
@@ -53,8 +58,25 @@ class LiftedCloud:
     points_in: int
 
 
+#: Voxel indices are packed into one int64 key, 21 bits per axis (±2**20 voxels: ±105 km at 0.1 m).
+_AXIS_BITS = 21
+_AXIS_HALF = 1 << (_AXIS_BITS - 1)
+
+
+def _pack_voxels(idx: np.ndarray) -> np.ndarray:
+    """One sortable int64 key per voxel index row (n, 3); indices out of range are an InputError."""
+    shifted = idx + _AXIS_HALF
+    if len(idx) and (shifted.min() < 0 or shifted.max() >= 2 * _AXIS_HALF):
+        raise InputError(f"lifting: voxel index {int(np.abs(idx).max())} beyond ±{_AXIS_HALF} "
+                         "(points too far from the origin for the voxel size)")
+    return (shifted[:, 0] << (2 * _AXIS_BITS)) | (shifted[:, 1] << _AXIS_BITS) | shifted[:, 2]
+
+
 class _VoxelAccumulator:
-    """Per-voxel sums of xyz, confidence and class probabilities plus per-(voxel, label) votes."""
+    """Per-voxel sums of xyz, confidence and class probabilities plus per-(voxel, label) votes.
+
+    Memory: O(occupied voxels) plus at most :attr:`MERGE_EVERY_POINTS` raw points.
+    """
 
     #: Raw points held before they are merged into the voxels: bounds memory while merging
     #: (one ``np.unique`` over everything so far) only every few frames, not after each one.
@@ -62,14 +84,14 @@ class _VoxelAccumulator:
 
     def __init__(self, voxel_m: float) -> None:
         self.voxel_m = voxel_m
-        self.keys: np.ndarray = np.zeros((0, 3), np.int64)
+        self.keys: np.ndarray = np.zeros(0, np.int64)  # packed voxel keys, sorted
         self.sums: np.ndarray = np.zeros((0, 3 + 1 + N_CLASSES + 1))  # xyz, conf, prob, count
         self.votes: np.ndarray = np.zeros((0, 3), np.int64)  # voxel, label, count
         self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # keys, rows, labels
         self._pending_points = 0
 
     def add(self, xyz: np.ndarray, conf: np.ndarray, prob: np.ndarray, label: np.ndarray) -> None:
-        keys = np.floor(xyz / self.voxel_m).astype(np.int64)
+        keys = _pack_voxels(np.floor(xyz / self.voxel_m).astype(np.int64))
         rows = np.column_stack([xyz, conf, prob, np.ones(len(xyz))])
         self._pending.append((keys, rows, np.asarray(label, np.int64)))
         self._pending_points += len(xyz)
@@ -84,7 +106,7 @@ class _VoxelAccumulator:
         label = np.concatenate([lab for _, _, lab in self._pending])
         self._pending, self._pending_points = [], 0
         allk = np.concatenate([self.keys, keys])
-        uk, inv = np.unique(allk, axis=0, return_inverse=True)
+        uk, inv = np.unique(allk, return_inverse=True)
         inv = inv.reshape(-1)
         both = np.concatenate([self.sums, rows])
         sums = np.stack([np.bincount(inv, both[:, c], len(uk)) for c in range(both.shape[1])], axis=1)
@@ -92,8 +114,11 @@ class _VoxelAccumulator:
         old_votes[:, 0] = inv[old_votes[:, 0]] if len(old_votes) else old_votes[:, 0]
         new_votes = np.column_stack([inv[len(self.keys):], label, np.ones(len(label), np.int64)])
         v = np.concatenate([old_votes, new_votes])
-        uv, vinv = np.unique(v[:, :2], axis=0, return_inverse=True)
-        self.votes = np.column_stack([uv, np.bincount(vinv.reshape(-1), v[:, 2], len(uv)).astype(np.int64)])
+        # (voxel, label) pairs as one key: labels are >= -1 and below 2**31 (composite ids included)
+        pair = (v[:, 0] << 32) | (v[:, 1] + 1)
+        up, vinv = np.unique(pair, return_inverse=True)
+        self.votes = np.column_stack([up >> 32, (up & 0xFFFFFFFF) - 1,
+                                      np.bincount(vinv.reshape(-1), v[:, 2], len(up)).astype(np.int64)])
         self.keys, self.sums = uk, sums
 
     def cloud(self) -> SemanticCloud:
@@ -119,23 +144,31 @@ def lift_segmentation(
     recon: Reconstruction,
     seg: SegmentationResult,
     voxel_m: float,
-    stride: int = 2,
+    stride: int | None = None,
     min_conf: float = 0.0,
     progress: Callable[[float], None] | None = None,
+    max_points_per_frame: int = 320 * 240,
 ) -> LiftedCloud:
     """Semantic cloud of the registered frames of a *metric* ``recon`` segmented by ``seg``.
 
     Frames are matched by bundle index (``recon.frame_indices`` vs ``seg.frame_indices``); depth
-    (H, W) must have the segmentation maps' size.  Pixels on a ``stride`` grid with depth > 0
-    and confidence >= ``min_conf`` are used.
+    (H, W) and the maps (h, w) must have the same aspect ratio.  Pixels on a ``stride`` grid
+    (default: the smallest that keeps ``max_points_per_frame``) with depth > 0 and confidence
+    >= ``min_conf`` are used.
     """
     if not recon.metric:
         raise InputError("lift_segmentation: the reconstruction is not metric (ground its scale first)")
+    H, W = recon.depth.shape[1:]
+    h, w = seg.instance_maps.shape[1:]
+    if stride is None:
+        stride = max(1, int(np.ceil(np.sqrt(H * W / max(1, max_points_per_frame)))))
     if voxel_m <= 0 or stride < 1:
         raise InputError(f"lift_segmentation: voxel_m must be > 0 and stride >= 1, got {voxel_m}, {stride}")
     pos = {int(i): k for k, i in enumerate(seg.frame_indices)}
-    if seg.instance_maps.shape[1:] != recon.depth.shape[1:]:
-        raise InputError(f"lift_segmentation: maps {seg.instance_maps.shape[1:]} vs depth {recon.depth.shape[1:]}")
+    if abs(h * W - H * w) > 0.02 * H * W:
+        raise InputError(f"lift_segmentation: maps {(h, w)} and depth {(H, W)} differ in aspect ratio")
+    # flat map pixel of each flat depth pixel
+    map_of = (sample_index(H, h)[:, None] * w + sample_index(W, w)[None, :]).reshape(-1)
     table = np.vstack([seg.instance_class_prob, np.eye(N_CLASSES, dtype=np.float32)[UNKNOWN]])
     acc = _VoxelAccumulator(voxel_m)
     used, points = [], 0
@@ -146,8 +179,8 @@ def lift_segmentation(
         xyz, flat = unproject_depth(d, recon.K[k], recon.T_wc[k], stride)
         if len(flat) == 0:
             continue
-        a = seg.instance_maps[s].reshape(-1)[flat]
-        b = seg.overlap_maps[s].reshape(-1)[flat]
+        a = seg.instance_maps[s].reshape(-1)[map_of[flat]]
+        b = seg.overlap_maps[s].reshape(-1)[map_of[flat]]
         pa, pb = table[a], table[b]  # -1 indexes the unknown row
         both = (a >= 0) & (b >= 0)
         prob = np.where(both[:, None], 0.5 * (pa + pb), pa)

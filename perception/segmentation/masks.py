@@ -11,6 +11,7 @@ import numpy as np
 from scipy import ndimage
 
 from perception.errors import InputError
+from perception.resample import resize_nearest as resize_labels
 
 __all__ = ["Proposals", "mask_nms", "masks_from_labels", "resize_labels", "fill_unexplained"]
 
@@ -72,14 +73,6 @@ def masks_from_labels(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ids = np.unique(labels)
     ids = ids[ids >= 0]
     return labels[None] == ids[:, None, None], ids
-
-
-def resize_labels(labels: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Nearest-neighbour resize of integer label maps (..., h, w) to (..., height, width)."""
-    h, w = labels.shape[-2:]
-    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
-    return labels[..., rows[:, None], cols[None, :]]
 
 
 def fill_unexplained(labels: np.ndarray, radius_px: float) -> np.ndarray:

@@ -2,7 +2,9 @@
 
 Per-pixel class probabilities are derived on demand from the per-instance table (a dense
 (N, H, W, C) array of a 40-frame 640x480 survey would take ~270 MB); ``class_prob_map(i)``
-gives one frame's (H, W, C) map.
+gives one frame's (H, W, C) map.  Maps are held at the backend's working resolution, which
+bounds their memory; consumers at another resolution read them with
+:func:`perception.resample.resize_nearest`.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ UNKNOWN = 0
 class SegmentationResult:
     """Temporally consistent instances of one frame sequence.
 
+    Maps are at the backend's working resolution (H, W), not necessarily the frames'.
     ``instance_maps`` (N, H, W) int32: the primary (oldest) instance per pixel, -1 none;
     ``overlap_maps`` (N, H, W) int32: a second instance covering the pixel, -1 none;
     ``instance_class_prob`` (M, C) float32: class probabilities of instance id m (ids are

@@ -31,7 +31,7 @@ from perception.segmentation.classical import (
     working_image,
 )
 from perception.segmentation.discovery import discover
-from perception.segmentation.masks import Proposals, resize_labels
+from perception.segmentation.masks import Proposals
 from perception.segmentation.result import SegmentationResult
 from perception.segmentation.sam2_propagation import Sam2VideoPropagator
 from perception.segmentation.sam_models import (
@@ -100,7 +100,8 @@ class SamProposer:
 
 def _with_proposer(params: ClassicalParams | None, proposer: SamProposer) -> ClassicalParams:
     base = params or ClassicalParams()
-    return ClassicalParams(base.working_scale, proposer, base.flow_preset, base.fb_max_err_px)  # type: ignore[arg-type]
+    return ClassicalParams(base.working_scale, proposer, base.flow_preset, base.fb_max_err_px,  # type: ignore[arg-type]
+                           max_working_px=base.max_working_px)
 
 
 class SamBackend(ClassicalBackend):
@@ -140,13 +141,12 @@ class Sam2Backend(ClassicalBackend):
         """Segment ``frames`` (all one size); ``recon`` is not needed by this backend."""
         H, W = frame_size(frames)
         p = self.params
-        small = [working_image(f.image, p.working_scale) for f in frames]
+        small = [working_image(f.image, p.scale_for(H, W)) for f in frames]
         with Sam2VideoPropagator(self.predictor, small) as prop:
             disc = discover(small, p.proposer, prop, self.discovery_params(), progress, len(small))
             self.last_prompts = prop.prompts
         probs = instance_class_probs(disc, small, self.classifier)
-        full = resize_labels(disc.layers, H, W)
         return SegmentationResult(
-            np.ascontiguousarray(full[:, 0]), np.ascontiguousarray(full[:, 1]), probs, disc.keyframes,
+            np.ascontiguousarray(disc.layers[:, 0]), np.ascontiguousarray(disc.layers[:, 1]), probs, disc.keyframes,
             disc.uncovered_ratio, np.array([f.index for f in frames], np.int64), self.name,
         )

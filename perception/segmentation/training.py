@@ -53,7 +53,7 @@ def bundle_samples(bundles: Sequence[str | Path], params: ClassicalParams | None
         for pos in range(0, len(bundle.frames), frame_step):
             frame = bundle.load_frame(pos)
             rec = bundle.frames[pos]
-            small = working_image(frame.image, params.working_scale)
+            small = working_image(frame.image, params.scale_for(*frame.image.shape[:2]))
             truth = read_label(gt / "labels" / f"{rec.index:06d}.png")
             if truth.shape != frame.image.shape[:2]:
                 raise InputError(f"train-terrain: {gt}/labels/{rec.index:06d}.png is {truth.shape}, "

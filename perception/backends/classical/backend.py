@@ -3,10 +3,14 @@ plane-sweep depth with confidence, on the CPU and without model weights.
 
 Result conventions (same as every backend): ``T_wc`` camera-to-world in the first registered
 camera's frame (that camera is the identity), arbitrary scale (normalised so that the median
-depth of the sparse points seen by that camera is 1), ``metric=False``; ``K`` (3, 3) per frame in
-pixels of the frames as given; depth z along the optical axis and confidence in [0, 1], both at
-the frames' resolution (computed at ``config.working_width`` and resampled); unregistered frames
-have ``registered = False``, identity pose and zero depth/confidence.
+depth of the sparse points seen by that camera is 1), ``metric=False``; depth z along the optical
+axis and confidence in [0, 1] at the dense resolution (``config.working_width`` x
+``ClassicalParams.dense_scale`` wide), ``K`` (3, 3) per frame in pixels of those depth maps;
+unregistered frames have ``registered = False``, identity pose and zero depth/confidence.
+
+Memory is bounded by the working resolution, not the frames' size: one frame's image at a time
+while features are extracted, then per frame its working-width gray image, features and dense
+depth (all O(frames x working pixels)).
 """
 
 from __future__ import annotations
@@ -186,26 +190,18 @@ def reconstruct_classical(frames: list[Frame], camera: CameraModel, config: Reco
         conf_w[r] = combine_confidence(res.score, res.margin, res.textured & (depth_w[r] > 0), agree, checked,
                                        prm.confidence)
 
-    # Back to the frames' resolution.
-    H, W = camera.height, camera.width
-    depth = np.zeros((n, H, W), np.float32)
-    conf = np.zeros((n, H, W), np.float32)
-    for r in stats:
-        depth[r] = cv2.resize(depth_w[r], (W, H), interpolation=cv2.INTER_NEAREST)
-        conf[r] = cv2.resize(conf_w[r], (W, H), interpolation=cv2.INTER_LINEAR)
-    conf = np.clip(np.where(depth > 0, conf, 0.0), 0.0, 1.0)
+    # Depth stays at the resolution it was computed at (K below is in its pixels): memory is
+    # O(frames x dense pixels), independent of the frames' size.
+    conf_w = np.clip(np.where(depth_w > 0, conf_w, 0.0), 0.0, 1.0).astype(np.float32)
 
     T_wc = np.tile(np.eye(4), (n, 1, 1))
     T_wc[:, :3, :3] = np.transpose(state.R, (0, 2, 1))
     T_wc[:, :3, 3] = centres
     T_wc[~state.registered] = np.eye(4)
-    K_full = camera.K.copy()
-    K_full[0, 0] *= state.focal_factor
-    K_full[1, 1] *= state.focal_factor
     say(1.0, f"registered {n_reg}/{n}")
     log.info("classical reconstruction done in %.1f s", time.perf_counter() - t0)
     return Reconstruction(
-        T_wc=T_wc, K=np.repeat(K_full[None], n, axis=0), depth=depth, depth_conf=conf.astype(np.float32),
+        T_wc=T_wc, K=np.repeat(Kd[None], n, axis=0), depth=depth_w, depth_conf=conf_w,
         frame_indices=np.array([f.index for f in frames], dtype=np.int64), registered=state.registered.copy(),
         backend="classical", metric=False,
     )
