@@ -20,10 +20,10 @@ from perception.bundle import read_bundle
 from perception.config import SegmentationConfig
 from perception.eval_segmentation import entrance_error_m, id_consistency, mean_iou, per_class_iou, region_ids
 from perception.groundtruth import read_depth, read_label, read_poses_csv, read_scene, read_terrain
+from perception.resample import resize_nearest
 from perception.segmentation.lifting import lift_segmentation
 from perception.segmentation.registry import segment
 from perception.segmentation.targets import entrance_target
-from perception.resample import resize_nearest
 from perception.types import Reconstruction
 
 
