@@ -9,6 +9,7 @@ Everything the run produces is written under ``out_dir`` atomically.
 from __future__ import annotations
 
 import logging
+import resource
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -74,9 +75,12 @@ class _Run:
         finally:
             self.timings[name] = round(time.perf_counter() - t0, 4)
             self.report["timings_s"] = dict(self.timings)
+            # the process's peak so far (Linux: KiB), so a stage that grows memory shows where
+            self.report.setdefault("peak_rss_mb", {})[name] = round(
+                resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         self.stopped = name
         self.progress(name, 1.0)
-        log.info("%s done in %.2f s", name, self.timings[name])
+        log.info("%s done in %.2f s (peak RSS %.0f MB)", name, self.timings[name], self.report["peak_rss_mb"][name])
 
 
 # ---------------------------------------------------------------- stages
@@ -152,9 +156,11 @@ def _segment(run: _Run, recon: Reconstruction) -> SemanticCloud:
     atomic.write_npz(run.out / "segmentation.npz", frame_indices=seg.frame_indices, keyframes=seg.keyframes,
                      class_maps=seg.class_maps().astype(np.uint8), instance_maps=seg.instance_maps,
                      n_frames=np.int64(len(run.bundle.frames)))
+    lifted = lift_segmentation(recon, seg, cfg.voxel_m, min_conf=cfg.min_depth_conf)
     run.report["segmentation"] = {"backend": seg.backend, "keyframes": len(seg.keyframes), "frames": len(seg),
-                                  "instances": seg.n_instances}
-    return lift_segmentation(recon, seg, cfg.voxel_m, min_conf=cfg.min_depth_conf).cloud
+                                  "instances": seg.n_instances, "map_size": list(seg.instance_maps.shape[1:]),
+                                  "voxel_m": lifted.voxel_m}
+    return lifted.cloud
 
 
 def _targets(

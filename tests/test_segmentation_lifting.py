@@ -100,6 +100,19 @@ def test_default_stride_bounds_points_per_frame() -> None:
     assert lift_segmentation(_recon(depth, np.ones_like(depth)), seg, voxel_m=0.001).points_in == 2 * 60 * 80
 
 
+def test_voxel_budget_coarsens_exactly() -> None:
+    # 20 x 20 pixels 0.5 m apart at depth 5 (f = 10): 400 voxels of 0.5 m, but a budget of 150
+    prim = np.zeros((1, 20, 20))
+    depth = np.full((1, 20, 20), 5.0, np.float32)
+    seg = _seg(prim, np.full_like(prim, -1), _probs())
+    lifted = lift_segmentation(_recon(depth, np.ones_like(depth)), seg, voxel_m=0.5, stride=1, max_voxels=150)
+    assert lifted.voxel_m == 1.0 and len(lifted.cloud) == 100 and lifted.points_in == 400
+    # each 1 m voxel holds two pixel columns at x = -4.75 + 0.5 k: their mean is on the half metre
+    assert sorted(set(np.round(lifted.cloud.xyz[:, 0], 6).tolist())) == [k + 0.5 for k in range(-5, 5)]
+    assert (lifted.cloud.instance_id == 0).all() and np.allclose(lifted.cloud.class_prob[:, 3], 1.0)
+    assert lift_segmentation(_recon(depth, np.ones_like(depth)), seg, voxel_m=0.5, stride=1).voxel_m == 0.5
+
+
 def test_lifting_bad_input() -> None:
     depth = np.ones((1, 4, 4), np.float32)
     seg = _seg(np.zeros((1, 4, 4)), np.full((1, 4, 4), -1), _probs())

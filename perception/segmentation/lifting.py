@@ -51,11 +51,13 @@ def split_composite(cid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class LiftedCloud:
-    """The cloud and what went into it: ``frames_used`` (bundle indices), ``points_in`` before voxels."""
+    """The cloud and what went into it: ``frames_used`` (bundle indices), ``points_in`` before
+    voxels, ``voxel_m`` the voxel edge used (above the one asked for when the voxel budget bound)."""
 
     cloud: SemanticCloud
     frames_used: np.ndarray
     points_in: int
+    voxel_m: float
 
 
 #: Voxel indices are packed into one int64 key, 21 bits per axis (±2**20 voxels: ±105 km at 0.1 m).
@@ -72,28 +74,51 @@ def _pack_voxels(idx: np.ndarray) -> np.ndarray:
     return (shifted[:, 0] << (2 * _AXIS_BITS)) | (shifted[:, 1] << _AXIS_BITS) | shifted[:, 2]
 
 
+def _unpack_voxels(keys: np.ndarray) -> np.ndarray:
+    """Voxel index rows (n, 3) of packed keys (inverse of :func:`_pack_voxels`)."""
+    mask = (1 << _AXIS_BITS) - 1
+    return np.column_stack([keys >> (2 * _AXIS_BITS), (keys >> _AXIS_BITS) & mask, keys & mask]) - _AXIS_HALF
+
+
+def _combine(keys: np.ndarray, sums: np.ndarray, votes: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows with equal keys summed: ``keys`` (n,), ``sums`` (n, c), ``votes`` (m, 3) (row, label,
+    count) -> unique sorted keys, their sums, and the votes per (voxel, label)."""
+    uk, inv = np.unique(keys, return_inverse=True)
+    inv = inv.reshape(-1)
+    out = np.stack([np.bincount(inv, sums[:, c], len(uk)) for c in range(sums.shape[1])], axis=1)
+    # (voxel, label) pairs as one key: labels are >= -1 and below 2**31 (composite ids included)
+    pair = (inv[votes[:, 0]] << 32) | (votes[:, 1] + 1)
+    up, vinv = np.unique(pair, return_inverse=True)
+    counts = np.bincount(vinv.reshape(-1), votes[:, 2], len(up)).astype(np.int64)
+    return uk, out, np.column_stack([up >> 32, (up & 0xFFFFFFFF) - 1, counts])
+
+
 class _VoxelAccumulator:
     """Per-voxel sums of xyz, confidence and class probabilities plus per-(voxel, label) votes.
 
-    Memory: O(occupied voxels) plus at most :attr:`MERGE_EVERY_POINTS` raw points.
+    Memory is bounded by design: at most ``max_voxels`` voxels (about 160 bytes each) plus
+    :attr:`MERGE_EVERY_POINTS` raw points.  A survey whose surface would need more voxels gets
+    coarser ones: the voxel edge doubles and the sums are re-binned (exact: they are additive),
+    so ``voxel_m`` may end above the size asked for.
     """
 
     #: Raw points held before they are merged into the voxels: bounds memory while merging
     #: (one ``np.unique`` over everything so far) only every few frames, not after each one.
-    MERGE_EVERY_POINTS = 1_000_000
+    MERGE_EVERY_POINTS = 500_000
 
-    def __init__(self, voxel_m: float) -> None:
+    def __init__(self, voxel_m: float, max_voxels: int = 1_500_000) -> None:
         self.voxel_m = voxel_m
+        self.max_voxels = max_voxels
         self.keys: np.ndarray = np.zeros(0, np.int64)  # packed voxel keys, sorted
         self.sums: np.ndarray = np.zeros((0, 3 + 1 + N_CLASSES + 1))  # xyz, conf, prob, count
         self.votes: np.ndarray = np.zeros((0, 3), np.int64)  # voxel, label, count
-        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # keys, rows, labels
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # xyz, rows, labels
         self._pending_points = 0
 
     def add(self, xyz: np.ndarray, conf: np.ndarray, prob: np.ndarray, label: np.ndarray) -> None:
-        keys = _pack_voxels(np.floor(xyz / self.voxel_m).astype(np.int64))
         rows = np.column_stack([xyz, conf, prob, np.ones(len(xyz))])
-        self._pending.append((keys, rows, np.asarray(label, np.int64)))
+        self._pending.append((xyz, rows, np.asarray(label, np.int64)))
         self._pending_points += len(xyz)
         if self._pending_points >= self.MERGE_EVERY_POINTS:
             self._merge()
@@ -101,25 +126,20 @@ class _VoxelAccumulator:
     def _merge(self) -> None:
         if not self._pending:
             return
-        keys = np.concatenate([k for k, _, _ in self._pending])
+        xyz = np.concatenate([p for p, _, _ in self._pending])
         rows = np.concatenate([r for _, r, _ in self._pending])
         label = np.concatenate([lab for _, _, lab in self._pending])
         self._pending, self._pending_points = [], 0
-        allk = np.concatenate([self.keys, keys])
-        uk, inv = np.unique(allk, return_inverse=True)
-        inv = inv.reshape(-1)
-        both = np.concatenate([self.sums, rows])
-        sums = np.stack([np.bincount(inv, both[:, c], len(uk)) for c in range(both.shape[1])], axis=1)
-        old_votes = self.votes.copy()
-        old_votes[:, 0] = inv[old_votes[:, 0]] if len(old_votes) else old_votes[:, 0]
-        new_votes = np.column_stack([inv[len(self.keys):], label, np.ones(len(label), np.int64)])
-        v = np.concatenate([old_votes, new_votes])
-        # (voxel, label) pairs as one key: labels are >= -1 and below 2**31 (composite ids included)
-        pair = (v[:, 0] << 32) | (v[:, 1] + 1)
-        up, vinv = np.unique(pair, return_inverse=True)
-        self.votes = np.column_stack([up >> 32, (up & 0xFFFFFFFF) - 1,
-                                      np.bincount(vinv.reshape(-1), v[:, 2], len(up)).astype(np.int64)])
-        self.keys, self.sums = uk, sums
+        keys = _pack_voxels(np.floor(xyz / self.voxel_m).astype(np.int64))
+        n_old = len(self.keys)
+        new_votes = np.column_stack([n_old + np.arange(len(label)), label, np.ones(len(label), np.int64)])
+        self.keys, self.sums, self.votes = _combine(np.concatenate([self.keys, keys]),
+                                                    np.concatenate([self.sums, rows]),
+                                                    np.concatenate([self.votes, new_votes]))
+        while len(self.keys) > self.max_voxels:
+            self.voxel_m *= 2.0
+            coarse = _pack_voxels(np.floor_divide(_unpack_voxels(self.keys), 2))
+            self.keys, self.sums, self.votes = _combine(coarse, self.sums, self.votes)
 
     def cloud(self) -> SemanticCloud:
         self._merge()
@@ -148,13 +168,15 @@ def lift_segmentation(
     min_conf: float = 0.0,
     progress: Callable[[float], None] | None = None,
     max_points_per_frame: int = 320 * 240,
+    max_voxels: int = 1_500_000,
 ) -> LiftedCloud:
     """Semantic cloud of the registered frames of a *metric* ``recon`` segmented by ``seg``.
 
     Frames are matched by bundle index (``recon.frame_indices`` vs ``seg.frame_indices``); depth
     (H, W) and the maps (h, w) must have the same aspect ratio.  Pixels on a ``stride`` grid
     (default: the smallest that keeps ``max_points_per_frame``) with depth > 0 and confidence
-    >= ``min_conf`` are used.
+    >= ``min_conf`` are used.  The cloud holds at most ``max_voxels`` voxels (see
+    :class:`_VoxelAccumulator`).
     """
     if not recon.metric:
         raise InputError("lift_segmentation: the reconstruction is not metric (ground its scale first)")
@@ -170,7 +192,7 @@ def lift_segmentation(
     # flat map pixel of each flat depth pixel
     map_of = (sample_index(H, h)[:, None] * w + sample_index(W, w)[None, :]).reshape(-1)
     table = np.vstack([seg.instance_class_prob, np.eye(N_CLASSES, dtype=np.float32)[UNKNOWN]])
-    acc = _VoxelAccumulator(voxel_m)
+    acc = _VoxelAccumulator(voxel_m, max_voxels)
     used, points = [], 0
     todo = [k for k in range(len(recon.T_wc)) if recon.registered[k] and int(recon.frame_indices[k]) in pos]
     for n, k in enumerate(todo):
@@ -194,4 +216,5 @@ def lift_segmentation(
             progress((n + 1) / len(todo))
     if not used:
         raise InputError("lift_segmentation: no registered, segmented frame has valid depth")
-    return LiftedCloud(acc.cloud(), np.asarray(used), points)
+    cloud = acc.cloud()
+    return LiftedCloud(cloud, np.asarray(used), points, acc.voxel_m)
