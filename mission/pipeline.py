@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import resource
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +28,7 @@ from perception.errors import DropzoneError, InputError, NoSafeZone, ScaleUnobse
 from perception.groundtruth import read_depth, read_label, read_poses_csv, write_poses_csv
 from perception.maps_io import save_maps_npz
 from perception.traversability import traversability_map
-from perception.types import MissionPlan, Reconstruction, SemanticCloud, TraversabilityMap
+from perception.types import Frame, MissionPlan, Reconstruction, SemanticCloud, TraversabilityMap
 from planner.zones import rank_zones
 from planner.zones_io import write_zones_geojson, zone_settings, zones_report
 
@@ -86,6 +86,21 @@ class _Run:
 # ---------------------------------------------------------------- stages
 
 
+class _LazyFrames(Sequence[Frame]):
+    """Frames of a bundle decoded on access, so no stage holds every full-size image at once."""
+
+    def __init__(self, bundle: SurveyBundle, positions: list[int]) -> None:
+        self._bundle, self._positions = bundle, positions
+
+    def __len__(self) -> int:
+        return len(self._positions)
+
+    def __getitem__(self, k):  # type: ignore[override]  # int or slice, as a list
+        if isinstance(k, slice):
+            return _LazyFrames(self._bundle, self._positions[k])
+        return self._bundle.load_frame(self._positions[k])
+
+
 def _ground_truth_geometry(bundle: SurveyBundle) -> Reconstruction:
     """Metric reconstruction from ``groundtruth/``: true poses and depth, confidence 1 where seen."""
     gt = bundle.groundtruth
@@ -114,7 +129,7 @@ def _ground_truth_labels(bundle: SurveyBundle) -> np.ndarray:
 def _reconstruct(run: _Run) -> Reconstruction:
     from perception.reconstruction import reconstruct
 
-    frames = list(run.bundle.iter_frames())
+    frames = _LazyFrames(run.bundle, list(range(len(run.bundle.frames))))
     cfg = run.config.reconstruction
     return reconstruct(frames, run.bundle.camera, backend=cfg.backend, config=cfg,
                        progress=lambda f, message="": run.progress("reconstruct", f))
@@ -151,7 +166,7 @@ def _segment(run: _Run, recon: Reconstruction) -> SemanticCloud:
 
     cfg = run.config.segmentation
     keep = {int(i) for i in recon.frame_indices[recon.registered]}
-    frames = [f for f in run.bundle.iter_frames() if f.index in keep]
+    frames = _LazyFrames(run.bundle, [k for k, f in enumerate(run.bundle.frames) if f.index in keep])
     seg = segment(frames, cfg, progress=lambda f: run.progress("segment", 0.8 * f), recon=recon)
     atomic.write_npz(run.out / "segmentation.npz", frame_indices=seg.frame_indices, keyframes=seg.keyframes,
                      class_maps=seg.class_maps().astype(np.uint8), instance_maps=seg.instance_maps,

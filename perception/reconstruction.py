@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import importlib
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -45,11 +45,11 @@ def _resolve(backend: str) -> Callable[..., Reconstruction]:
     return getattr(importlib.import_module(module), func)
 
 
-def reconstruct(frames: list[Frame], camera: CameraModel, backend: str = "classical",
+def reconstruct(frames: Sequence[Frame], camera: CameraModel, backend: str = "classical",
                 config: ReconstructionConfig | None = None, progress: Progress | None = None) -> Reconstruction:
     """Reconstruct ``frames`` with the named backend (poses at arbitrary scale unless ``metric``)."""
     fn = _resolve(backend)
-    frames = list(frames)
+    frames = frames if isinstance(frames, Sequence) else list(frames)  # a lazy sequence stays lazy
     if len(frames) < MIN_REGISTERED:
         raise ReconstructionFailed(f"{len(frames)} frames given; reconstruction needs at least {MIN_REGISTERED}")
     recon = fn(frames, camera, config or ReconstructionConfig.model_validate({"backend": backend}), progress)

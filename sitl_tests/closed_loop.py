@@ -3,8 +3,10 @@
 :func:`fly_closed_loop` runs one loop on the simulated vehicle over loopback UDP: a synthetic scene
 bundle, the sim rendering frames of it at its pose (with sidecar truth), the daemon capturing them
 over its ``dir:`` source while the sim flies the survey the ground station's trigger started, the
-worker running perception from the captured frames' truth (:func:`mission.sim_truth.oracle_pipeline`),
-zones, the DDTO plan, upload and the sim flying it.  :func:`check_outcome` is shared with the
+worker running perception from the captured frames' truth (:func:`mission.sim_truth.oracle_pipeline`)
+or, with ``oracle=None``, the CPU backends on the captured frames (the truth is attached to the
+captured bundle only after the run, for the checks), zones, the DDTO plan, upload and the sim
+flying it.  :func:`check_outcome` is shared with the
 ArduPilot SITL test: the vehicle ends over (or in) the selected zone, which is safe in the scene's
 ground truth and has a UGV path to the entrance there.
 """
@@ -22,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from mission.capture import DirectorySource
-from mission.daemon import SurveyDaemon
+from mission.daemon import SurveyDaemon, default_pipeline
 from mission.ground import TriggerResult, trigger_survey
 from mission.link import MavlinkLink
 from mission.mavlink_env import mavlink2 as mavlink
@@ -30,7 +32,7 @@ from mission.sim.background import SimThread
 from mission.sim.camera import load_scene_view
 from mission.sim.config import SimConfig
 from mission.sim.truth import default_truth_dir
-from mission.sim_truth import oracle_pipeline
+from mission.sim_truth import attach_sim_truth, oracle_pipeline
 from perception.bundle import read_bundle
 from perception.config import Config
 from perception.groundtruth import read_poses_csv, read_terrain
@@ -67,10 +69,10 @@ class LoopResult:
         return Path(self.summary["out"])
 
 
-def make_scene(root: Path, kind: str, seed: int = 0) -> Path:
+def make_scene(root: Path, kind: str, seed: int = 0, size: tuple[int, int] = FRAME_SIZE) -> Path:
     """A small synth bundle (the sim's world and the ground truth): 240x180 camera, 20 m altitude."""
-    return Path(synthesize(SynthParams(scene=kind, seed=seed, altitude=20.0, frames=2, width=FRAME_SIZE[0],
-                                       height=FRAME_SIZE[1]), root / f"scene-{kind}"))
+    return Path(synthesize(SynthParams(scene=kind, seed=seed, altitude=20.0, frames=2, width=size[0],
+                                       height=size[1]), root / f"scene-{kind}"))
 
 
 def survey_area(scene: Path, half_x_m: float = 8.0, half_y_m: float = 6.0) -> tuple[float, float, float, float]:
@@ -126,10 +128,14 @@ async def trigger_and_follow(gcs_link: MavlinkLink, daemon: SurveyDaemon, survey
 
 async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed: int = 0, speedup: float = 4.0,
                           survey_s: float = 8.0, max_frames: int = 0, flight_timeout_s: float = 40.0,
-                          log: Callable[[str], None] = print) -> LoopResult:
-    """One closed loop on the sim (see the module docstring); returns when the mission is flown or timed out."""
+                          log: Callable[[str], None] = print, oracle: str | None = "all",
+                          frame_size: tuple[int, int] = FRAME_SIZE, pipeline_timeout_s: float = 90.0) -> LoopResult:
+    """One closed loop on the sim (see the module docstring); returns when the mission is flown or timed out.
+
+    ``oracle`` None runs the configured CPU perception backends on the captured frames.
+    """
     t0 = time.monotonic()
-    scene = make_scene(tmp_path, kind, seed)
+    scene = make_scene(tmp_path, kind, seed, frame_size)
     res = LoopResult(scene)
     res.times["scene"] = time.monotonic() - t0
     view = load_scene_view(scene)
@@ -141,7 +147,7 @@ async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed:
                         deny_odometry=True, loss=loss, seed=seed, timesync_period_s=0.0,
                         survey_area_enu_m=area)
     cfg = loop_config(tmp_path)
-    pipeline = oracle_pipeline(truth, scene)
+    pipeline = oracle_pipeline(truth, scene, oracle) if oracle else default_pipeline
     with SimThread(sim_cfg, view) as sim:
         companion = "udpout:" + sim_cfg.connect.split(":", 1)[1]
         gcs_port = int(sim_cfg.gcs.rsplit(":", 1)[1])  # type: ignore[union-attr]
@@ -156,7 +162,7 @@ async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed:
                     res.times["connect"] = time.monotonic() - t0 - res.times["scene"]
                     t1 = time.monotonic()
                     async with gcs(gcs_port) as g:
-                        await trigger_and_follow(g, daemon, survey_s, max_frames, 90.0, res)
+                        await trigger_and_follow(g, daemon, survey_s, max_frames, pipeline_timeout_s, res)
                     res.times["trigger_to_upload"] = time.monotonic() - t1
                     status = daemon.machine.status
                     res.summary = status.result if isinstance(status.result, dict) else {}
@@ -180,22 +186,26 @@ async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed:
                 finally:
                     run.cancel()
     res.times["total"] = time.monotonic() - t0
+    if not oracle and res.summary.get("bundle"):
+        attach_sim_truth(res.bundle, truth, scene)  # for check_outcome; perception never saw it
     return res
 
 
 def check_outcome(res: LoopResult, scene: Path, hover_tol_m: float = 1.0,
-                  hover_height_m: float | None = None, max_stamp_err_m: float = 1.5) -> dict[str, Any]:
+                  hover_height_m: float | None = None, max_stamp_err_m: float = 1.5,
+                  backend: dict[str, str] | None = None) -> dict[str, Any]:
     """Assert the loop's outcome against the scene's ground truth; returns the zone metrics.
 
     The report is the one the daemon's worker wrote for the captured bundle (its groundtruth/ holds
     the captured frames' truth); the vehicle's last position ``res.final_enu_m`` (world ENU m) must be
     within ``hover_tol_m`` horizontally of the selected zone, at the plan's hover height above it or
     on the ground there.  Each captured frame's odometry position (interpolated at its capture time)
-    must lie within ``max_stamp_err_m`` of its true camera position.
+    must lie within ``max_stamp_err_m`` of its true camera position.  ``backend`` is the report's
+    expected ``backend`` section (default: both stages from the oracle).
     """
     report = json.loads((res.out / "report.json").read_text())
     assert report["inputs"]["bundle"] == str(res.bundle.resolve()), report["inputs"]
-    assert report["backend"] == {"reconstruction": "oracle", "segmentation": "oracle"}
+    assert report["backend"] == (backend or {"reconstruction": "oracle", "segmentation": "oracle"}), report["backend"]
     frames = res.summary["capture"]["frames"]
     assert report["inputs"]["frames"] == frames >= 8
     idx, T_wc = read_poses_csv(res.bundle / "groundtruth" / "poses.csv")

@@ -13,6 +13,7 @@ from perception.backends.classical.pair_geometry import verify_pair
 from perception.config import ReconstructionConfig
 from perception.errors import InputError, ReconstructionFailed
 from perception.eval_depth import depth_metrics
+from perception.resample import resize_nearest
 from perception.reconstruction import BACKENDS, backend_names, reconstruct
 from perception.trajectory_metrics import align_sim3, ate, path_length_m
 from perception.types import Frame
@@ -79,25 +80,28 @@ def test_registration_accuracy(scene, recon):
     np.testing.assert_allclose(rec.T_wc[0], np.eye(4), atol=1e-9)
     err = ate(rec.T_wc, scene.T_wc)
     assert err.rmse <= 0.005 * path_length_m(scene.T_wc)
-    np.testing.assert_allclose(rec.K[0], scene.camera.K)
+    # K is in pixels of the depth maps (held at the dense resolution, half the working width)
+    h, w = rec.depth.shape[1:]
+    assert w == 160 and h == round(scene.camera.height * 160 / scene.camera.width)
+    np.testing.assert_allclose(rec.K[0], scene.camera.scaled(w, h).K, atol=1e-9)
     fr = [f for f, _ in calls]
     assert fr == sorted(fr) and fr[-1] == 1.0 and all(isinstance(m, str) for _, m in calls)
 
 
 def test_depth_accuracy_and_confidence(scene, recon):
     rec, _ = recon
-    assert rec.depth.shape == scene.depth.shape == rec.depth_conf.shape
+    assert rec.depth.shape == rec.depth_conf.shape and rec.depth.shape[1:] < scene.depth.shape[1:]
     assert rec.depth_conf.min() >= 0.0 and rec.depth_conf.max() <= 1.0
     s = align_sim3(rec.T_wc, scene.T_wc).s
-    d = rec.depth * s
-    m = depth_metrics(d, rec.depth_conf, scene.depth)
+    m = depth_metrics(rec.depth * s, rec.depth_conf, scene.depth)  # compared at the truth's pixels
+    d, conf = (resize_nearest(a, *scene.depth.shape[1:]) for a in (rec.depth * s, rec.depth_conf))
     assert m["depth_absrel"] < 0.05
     assert m["depth_delta1"] > 0.95
     assert m["depth_conf_coverage"] > 0.5
     # Confidence predicts error: confident pixels are more accurate than the rest.
     rel = np.abs(d - scene.depth) / scene.depth
     has = d > 0
-    hi, lo = has & (rec.depth_conf >= 0.5), has & (rec.depth_conf < 0.5)
+    hi, lo = has & (conf >= 0.5), has & (conf < 0.5)
     assert lo.sum() > 100
     assert np.mean(rel[hi]) < 0.5 * np.mean(rel[lo])
 

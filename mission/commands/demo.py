@@ -10,12 +10,12 @@
    uploads and verifies the mission and starts it; the sim flies it;
 5. a summary with the report path.
 
-Perception runs on the frames the daemon captured.  By default its stages read those frames'
-ground truth (``--oracle all``; the sim writes a sidecar per rendered frame into ``OUT/frames_truth``
-and :func:`mission.sim_truth.oracle_pipeline` attaches it to the captured bundle by pixel digest),
-because the CPU backends need minutes on two cores; ``--oracle none`` runs the configured backends
-on the captured bundle.  Everything else (MAVLink, capture, scale, zones, trajectory, upload,
-flight) is the real thing.
+Perception runs on the frames the daemon captured, with the configured CPU backends (classical
+reconstruction and segmentation) by default.  ``--oracle all`` (or ``geometry``/``semantics``) is
+the fast option: those stages read the captured frames' ground truth instead (the sim writes a
+sidecar per rendered frame into ``OUT/frames_truth`` and :func:`mission.sim_truth.oracle_pipeline`
+attaches it to the captured bundle by pixel digest).  Everything else (MAVLink, capture, scale,
+zones, trajectory, upload, flight) is the real thing.
 """
 
 from __future__ import annotations
@@ -46,8 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=30, help="frames of the synthetic scene bundle")
     p.add_argument("--survey-s", type=float, default=12.0, help="survey seconds the ground station asks for")
     p.add_argument("--speedup", type=float, default=3.0, help="sim motion speed-up (clocks stay real)")
-    p.add_argument("--oracle", choices=("all", "geometry", "semantics", "none"), default="all",
-                   help="perception from the scene's ground truth (default all; none = CPU backends, slow)")
+    p.add_argument("--oracle", choices=("all", "geometry", "semantics", "none"), default="none",
+                   help="stages that read the scene's ground truth instead of running perception "
+                        "(none = the CPU backends; all = the fast option)")
     p.add_argument("--no-fly", action="store_true", help="upload the mission but do not start it")
     p.add_argument("--config", help="YAML or TOML config file")
     p.add_argument("--timeout", type=float, default=170.0, help="give up after this many seconds")

@@ -34,19 +34,7 @@ from perception.segmentation.result import N_CLASSES, SegmentationResult
 from perception.segmentation.terrain_classifier import TerrainClassifier, load_classifier
 from perception.types import Frame, Reconstruction
 
-__all__ = ["ClassicalParams", "ClassicalBackend", "working_image", "instance_class_probs", "frame_size"]
-
-
-def frame_size(frames: Sequence[Frame]) -> tuple[int, int]:
-    """(H, W) shared by every frame; no frames or mixed sizes are an :class:`InputError`."""
-    if len(frames) == 0:
-        raise InputError("segmentation: no frames")
-    H, W = frames[0].image.shape[:2]
-    for f in frames:
-        if f.image.shape[:2] != (H, W):
-            raise InputError(f"segmentation: frame {f.index} is {f.image.shape[1]}x{f.image.shape[0]}, "
-                             f"the first frame {W}x{H}")
-    return H, W
+__all__ = ["ClassicalParams", "ClassicalBackend", "working_image", "working_images", "instance_class_probs"]
 
 
 @dataclass(frozen=True)
@@ -83,6 +71,26 @@ def working_image(image: np.ndarray, scale: float) -> np.ndarray:
     H, W = image.shape[:2]
     size = (max(8, round(W * scale)), max(8, round(H * scale)))
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def working_images(frames: Sequence[Frame], params: ClassicalParams) -> tuple[list[np.ndarray], list[int]]:
+    """Each frame at the working resolution and its bundle index, in one pass over ``frames``
+    (a lazy sequence decodes each frame once; only the working images are kept).  No frames
+    or mixed sizes are an :class:`InputError`."""
+    if len(frames) == 0:
+        raise InputError("segmentation: no frames")
+    small: list[np.ndarray] = []
+    indices: list[int] = []
+    size: tuple[int, int] | None = None
+    for f in frames:
+        H, W = f.image.shape[:2]
+        if size is None:
+            size = (H, W)
+        elif (H, W) != size:
+            raise InputError(f"segmentation: frame {f.index} is {W}x{H}, the first frame {size[1]}x{size[0]}")
+        small.append(working_image(f.image, params.scale_for(H, W)))
+        indices.append(f.index)
+    return small, indices
 
 
 def instance_class_probs(disc: Discovery, images: Sequence[np.ndarray], classifier: TerrainClassifier,
@@ -129,16 +137,15 @@ class ClassicalBackend:
                 recon: Reconstruction | None = None) -> SegmentationResult:
         """Segment ``frames`` (all one size); a metric ``recon`` (matched by frame index) adds
         height cues to the classifier, frames it lacks are classified by colour alone."""
-        H, W = frame_size(frames)
         p = self.params
-        small = [working_image(f.image, p.scale_for(H, W)) for f in frames]
+        small, indices = working_images(frames, p)
         hw = small[0].shape[:2]
         min_conf = self.config.min_depth_conf
         cache: dict[int, HeightCues | None] = {}
 
         def cues(t: int) -> HeightCues | None:
             if t not in cache:
-                cache[t] = recon_height_cues(recon, frames[t].index, hw, p.height, min_conf)
+                cache[t] = recon_height_cues(recon, indices[t], hw, p.height, min_conf)
             return cache[t]
 
         propose_at = None
@@ -154,5 +161,5 @@ class ClassicalBackend:
         probs = instance_class_probs(disc, small, self.classifier, cues)
         return SegmentationResult(
             np.ascontiguousarray(disc.layers[:, 0]), np.ascontiguousarray(disc.layers[:, 1]), probs, disc.keyframes,
-            disc.uncovered_ratio, np.array([f.index for f in frames], np.int64), self.name, p.fill_radius_px,
+            disc.uncovered_ratio, np.array(indices, np.int64), self.name, p.fill_radius_px,
         )

@@ -26,9 +26,8 @@ from perception.errors import InputError
 from perception.segmentation.classical import (
     ClassicalBackend,
     ClassicalParams,
-    frame_size,
     instance_class_probs,
-    working_image,
+    working_images,
 )
 from perception.segmentation.discovery import discover
 from perception.segmentation.masks import Proposals
@@ -139,14 +138,13 @@ class Sam2Backend(ClassicalBackend):
     def segment(self, frames: Sequence[Frame], progress: Callable[[float], None] | None = None,
                 recon: Reconstruction | None = None) -> SegmentationResult:
         """Segment ``frames`` (all one size); ``recon`` is not needed by this backend."""
-        H, W = frame_size(frames)
         p = self.params
-        small = [working_image(f.image, p.scale_for(H, W)) for f in frames]
+        small, indices = working_images(frames, p)
         with Sam2VideoPropagator(self.predictor, small) as prop:
             disc = discover(small, p.proposer, prop, self.discovery_params(), progress, len(small))
             self.last_prompts = prop.prompts
         probs = instance_class_probs(disc, small, self.classifier)
         return SegmentationResult(
             np.ascontiguousarray(disc.layers[:, 0]), np.ascontiguousarray(disc.layers[:, 1]), probs, disc.keyframes,
-            disc.uncovered_ratio, np.array([f.index for f in frames], np.int64), self.name,
+            disc.uncovered_ratio, np.array(indices, np.int64), self.name,
         )

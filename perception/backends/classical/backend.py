@@ -9,15 +9,15 @@ axis and confidence in [0, 1] at the dense resolution (``config.working_width`` 
 unregistered frames have ``registered = False``, identity pose and zero depth/confidence.
 
 Memory is bounded by the working resolution, not the frames' size: one frame's image at a time
-while features are extracted, then per frame its working-width gray image, features and dense
-depth (all O(frames x working pixels)).
+while features are extracted (``frames`` may be a lazy sequence that decodes on access), then per
+frame its working-width gray image, features and dense depth (all O(frames x working pixels)).
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -68,33 +68,37 @@ def _working_size(camera: CameraModel, width: int) -> tuple[int, int]:
     return ww, wh
 
 
-def _check_frames(frames: list[Frame], camera: CameraModel) -> None:
-    if not frames:
-        raise ReconstructionFailed("no frames to reconstruct (need at least 3)")
-    for f in frames:
-        h, w = f.image.shape[:2]
-        if (w, h) != (camera.width, camera.height):
-            raise InputError(f"frame {f.index}: size {w}x{h} differs from the camera's {camera.width}x{camera.height}")
+def _check_frame(f: Frame, camera: CameraModel) -> None:
+    h, w = f.image.shape[:2]
+    if (w, h) != (camera.width, camera.height):
+        raise InputError(f"frame {f.index}: size {w}x{h} differs from the camera's {camera.width}x{camera.height}")
 
 
-def reconstruct_classical(frames: list[Frame], camera: CameraModel, config: ReconstructionConfig | None = None,
+def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: ReconstructionConfig | None = None,
                           progress: Progress | None = None, params: ClassicalParams | None = None) -> Reconstruction:
     """Poses, depth and confidence of ``frames`` taken by ``camera`` (see module docstring)."""
     cfg = config or ReconstructionConfig.model_validate({})
     prm = params or ClassicalParams()
     say = progress or (lambda f, m: None)
-    _check_frames(frames, camera)
     n = len(frames)
+    if n == 0:
+        raise ReconstructionFailed("no frames to reconstruct (need at least 3)")
     ww, wh = _working_size(camera, cfg.working_width)
     cam_w = camera.scaled(ww, wh)
     K = cam_w.K
     t0 = time.perf_counter()
 
+    def load(k: int) -> tuple[int, Features]:
+        f = frames[k]  # a lazy sequence decodes the frame here: one image per worker in memory
+        _check_frame(f, camera)
+        return f.index, extract_features(to_gray(f.image, ww, wh), prm.max_features)
+
     # OpenCV and BLAS release the GIL: two worker threads keep both cores busy.
+    indices: list[int] = []
     with ThreadPoolExecutor(max_workers=prm.threads) as pool:
         feats: list[Features] = []
-        for k, ft in enumerate(pool.map(lambda f: extract_features(to_gray(f.image, ww, wh), prm.max_features),
-                                        frames)):
+        for k, (index, ft) in enumerate(pool.map(load, range(n))):
+            indices.append(index)
             feats.append(ft)
             say(0.15 * (k + 1) / n, f"features {k + 1}/{n}")
     usable = np.array([len(ft) >= prm.min_features for ft in feats])
@@ -126,7 +130,7 @@ def reconstruct_classical(frames: list[Frame], camera: CameraModel, config: Reco
                                         lambda fr: say(0.4 + 0.2 * fr, "registration"))
     n_reg = int(state.registered.sum())
     if n_reg < 3:
-        bad = [frames[k].index for k in range(n) if not state.registered[k]]
+        bad = [indices[k] for k in range(n) if not state.registered[k]]
         reason = (f"{int((~usable).sum())} frames have fewer than {prm.min_features} features, "
                   f"{len(verified)} of {len(pairs)} pairs verified")
         raise ReconstructionFailed(f"only {n_reg} of {n} frames registered (need 3): {reason}; "
@@ -202,6 +206,6 @@ def reconstruct_classical(frames: list[Frame], camera: CameraModel, config: Reco
     log.info("classical reconstruction done in %.1f s", time.perf_counter() - t0)
     return Reconstruction(
         T_wc=T_wc, K=np.repeat(Kd[None], n, axis=0), depth=depth_w, depth_conf=conf_w,
-        frame_indices=np.array([f.index for f in frames], dtype=np.int64), registered=state.registered.copy(),
+        frame_indices=np.array(indices, dtype=np.int64), registered=state.registered.copy(),
         backend="classical", metric=False,
     )
