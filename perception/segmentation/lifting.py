@@ -80,13 +80,19 @@ def _unpack_voxels(keys: np.ndarray) -> np.ndarray:
     return np.column_stack([keys >> (2 * _AXIS_BITS), (keys >> _AXIS_BITS) & mask, keys & mask]) - _AXIS_HALF
 
 
-def _combine(keys: np.ndarray, sums: np.ndarray, votes: np.ndarray
+def _combine(keys: np.ndarray, held: np.ndarray, rows: np.ndarray, votes: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows with equal keys summed: ``keys`` (n,), ``sums`` (n, c), ``votes`` (m, 3) (row, label,
-    count) -> unique sorted keys, their sums, and the votes per (voxel, label)."""
+    """Voxels with equal keys summed.  ``keys`` (n,) belong to ``held`` (h, c) rows, whose keys
+    are distinct (the voxels held so far: placed, not summed, and never copied into one array with
+    the new ones), then to ``rows`` (n - h, c); ``votes`` (m, 3) are (row, label, count).
+    Returns the unique sorted keys, their sums and the votes per (voxel, label)."""
     uk, inv = np.unique(keys, return_inverse=True)
     inv = inv.reshape(-1)
-    out = np.stack([np.bincount(inv, sums[:, c], len(uk)) for c in range(sums.shape[1])], axis=1)
+    out = np.zeros((len(uk), rows.shape[1]))
+    out[inv[:len(held)]] = held
+    rest = inv[len(held):]
+    for c in range(rows.shape[1]):
+        out[:, c] += np.bincount(rest, rows[:, c], len(uk))
     # (voxel, label) pairs as one key: labels are >= -1 and below 2**31 (composite ids included)
     pair = (inv[votes[:, 0]] << 32) | (votes[:, 1] + 1)
     up, vinv = np.unique(pair, return_inverse=True)
@@ -97,17 +103,18 @@ def _combine(keys: np.ndarray, sums: np.ndarray, votes: np.ndarray
 class _VoxelAccumulator:
     """Per-voxel sums of xyz, confidence and class probabilities plus per-(voxel, label) votes.
 
-    Memory is bounded by design: at most ``max_voxels`` voxels (about 160 bytes each) plus
-    :attr:`MERGE_EVERY_POINTS` raw points.  A survey whose surface would need more voxels gets
+    Memory is bounded by design: at most ``max_voxels`` voxels (about 160 bytes each, plus one
+    vote row per label seen there) plus :attr:`MERGE_EVERY_POINTS` raw points, about twice that
+    while merging (some 500 MB by default).  A survey whose surface would need more voxels gets
     coarser ones: the voxel edge doubles and the sums are re-binned (exact: they are additive),
     so ``voxel_m`` may end above the size asked for.
     """
 
     #: Raw points held before they are merged into the voxels: bounds memory while merging
     #: (one ``np.unique`` over everything so far) only every few frames, not after each one.
-    MERGE_EVERY_POINTS = 500_000
+    MERGE_EVERY_POINTS = 400_000
 
-    def __init__(self, voxel_m: float, max_voxels: int = 1_500_000) -> None:
+    def __init__(self, voxel_m: float, max_voxels: int = 1_000_000) -> None:
         self.voxel_m = voxel_m
         self.max_voxels = max_voxels
         self.keys: np.ndarray = np.zeros(0, np.int64)  # packed voxel keys, sorted
@@ -133,13 +140,12 @@ class _VoxelAccumulator:
         keys = _pack_voxels(np.floor(xyz / self.voxel_m).astype(np.int64))
         n_old = len(self.keys)
         new_votes = np.column_stack([n_old + np.arange(len(label)), label, np.ones(len(label), np.int64)])
-        self.keys, self.sums, self.votes = _combine(np.concatenate([self.keys, keys]),
-                                                    np.concatenate([self.sums, rows]),
+        self.keys, self.sums, self.votes = _combine(np.concatenate([self.keys, keys]), self.sums, rows,
                                                     np.concatenate([self.votes, new_votes]))
         while len(self.keys) > self.max_voxels:
             self.voxel_m *= 2.0
             coarse = _pack_voxels(np.floor_divide(_unpack_voxels(self.keys), 2))
-            self.keys, self.sums, self.votes = _combine(coarse, self.sums, self.votes)
+            self.keys, self.sums, self.votes = _combine(coarse, self.sums[:0], self.sums, self.votes)
 
     def cloud(self) -> SemanticCloud:
         self._merge()
@@ -168,7 +174,7 @@ def lift_segmentation(
     min_conf: float = 0.0,
     progress: Callable[[float], None] | None = None,
     max_points_per_frame: int = 320 * 240,
-    max_voxels: int = 1_500_000,
+    max_voxels: int = 1_000_000,
 ) -> LiftedCloud:
     """Semantic cloud of the registered frames of a *metric* ``recon`` segmented by ``seg``.
 

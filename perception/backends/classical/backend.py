@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from perception.backends.classical.confidence import ConfidenceParams, combine_confidence, consistency
-from perception.backends.classical.dense import SweepParams, choose_neighbours, plane_sweep
+from perception.backends.classical.dense import SweepParams, SweepResult, choose_neighbours, plane_sweep
 from perception.backends.classical.features import Features, extract_features, match_pair, select_pairs, to_gray
 from perception.backends.classical.pair_geometry import PairGeometry, verify_pair
 from perception.backends.classical.registration import RegistrationParams, register_incremental
@@ -166,26 +166,31 @@ def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: 
     depth_w = np.zeros((n, dh, dw), np.float32)
     stats = {}
     reg_idx = np.flatnonzero(state.registered)
-    for k, r in enumerate(reg_idx):
+
+    def sweep(r: int) -> tuple[np.ndarray, SweepResult, list[int]] | None:
         zr = zc[(img == r) & (zc > 0)]
         if len(zr) < 10:
-            continue
+            return None
         d_lo, d_hi = np.percentile(zr, [1, 99])
         d_lo, d_hi = d_lo * (1 - prm.depth_margin), d_hi * (1 + prm.depth_margin)
         nb = choose_neighbours(int(r), centres, view_dirs, state.registered, covis, float(np.median(zr)),
                                prm.sweep.n_neighbours)
         if not nb:
-            continue
+            return None
         R_nr = [state.R[c] @ state.R[r].T for c in nb]
         t_nr = [state.t[c] - R_nr[q] @ state.t[r] for q, c in enumerate(nb)]
         log.debug("frame %d: neighbours %s, depth %.3f..%.3f", r, nb, d_lo, d_hi)
         res = plane_sweep(gray_d[r], [gray_d[c] for c in nb], Kd, R_nr, t_nr, d_lo, d_hi, prm.sweep)
-        d = res.depth
-        if prm.median_filter > 1:
-            d = cv2.medianBlur(d, prm.median_filter)
-        depth_w[r] = np.where(res.textured, d, 0.0)
-        stats[r] = (res, nb)
-        say(0.6 + 0.3 * (k + 1) / len(reg_idx), f"depth {k + 1}/{len(reg_idx)}")
+        d = cv2.medianBlur(res.depth, prm.median_filter) if prm.median_filter > 1 else res.depth
+        return np.where(res.textured, d, 0.0), res, nb
+
+    # One frame's sweep per thread (OpenCV's remap and box filters release the GIL).
+    with ThreadPoolExecutor(max_workers=prm.threads) as pool:
+        for k, (r, out) in enumerate(zip(reg_idx, pool.map(sweep, reg_idx), strict=True)):
+            if out is not None:
+                depth_w[r], res, nb = out
+                stats[r] = (res, nb)
+            say(0.6 + 0.3 * (k + 1) / len(reg_idx), f"depth {k + 1}/{len(reg_idx)}")
 
     conf_w = np.zeros_like(depth_w)
     for r, (res, nb) in stats.items():
