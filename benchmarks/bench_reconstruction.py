@@ -1,13 +1,15 @@
 """Benchmark: the classical backend against pycolmap's incremental mapper on the same frames.
 
-For each bundle (default: the real ``brighton_beach`` set; pass synth bundles as arguments) both
-methods run in their own spawned process (so peak RSS is each one's own), on the frames resized
+For each bundle (default: the real ``brighton_beach`` set; pass synth bundles as arguments) the
+classical backend with its defaults, the classical backend with the previous defaults (the
+baseline of the same run: 64 sweep planes) and, whenever it is installed (``pip install
+.[bench]``), pycolmap run, each in its own spawned process (so peak RSS is each one's own), on the frames resized
 to ``--width`` with the known intrinsics of ``camera.json`` held fixed.  Printed per method:
 registered frames, Sim(3)-aligned ATE against ``groundtruth/poses.csv`` (m and % of path), wall
 and CPU time and peak RSS; for ours also the depth metrics where ``groundtruth/depth`` exists
 (depth scaled by the Sim(3) fit, so it measures shape, not the metric grounding).
 
-    python benchmarks/bench_reconstruction.py [BUNDLE ...] [--width 640] [--no-colmap]
+    python benchmarks/bench_reconstruction.py [BUNDLE ...] [--width 640] [--no-colmap] [--no-previous]
 """
 
 from __future__ import annotations
@@ -39,15 +41,24 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _ours(bundle: str, width: int, q: mp.Queue) -> None:
+#: The classical backend's settings before this benchmark's last tuning (issue 20), run as the baseline.
+PREVIOUS = {"n_planes": 64}
+
+
+def _ours(bundle: str, width: int, q: mp.Queue, sweep: dict | None = None) -> None:
+    from dataclasses import replace
+
+    from perception.backends.classical.backend import ClassicalParams, reconstruct_classical
     from perception.bundle import read_bundle
     from perception.config import ReconstructionConfig
-    from perception.reconstruction import reconstruct
 
     b = read_bundle(bundle)
     frames = list(b.iter_frames())
+    prm = ClassicalParams()
+    if sweep:
+        prm = replace(prm, sweep=replace(prm.sweep, **sweep))
     t0, c0 = time.perf_counter(), time.process_time()
-    rec = reconstruct(frames, b.camera, "classical", ReconstructionConfig(working_width=width))
+    rec = reconstruct_classical(frames, b.camera, ReconstructionConfig(working_width=width), params=prm)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     q.put({"index": rec.frame_indices, "T_wc": rec.T_wc, "registered": rec.registered, "wall": wall, "cpu": cpu,
            "depth": rec.depth, "conf": rec.depth_conf,
@@ -121,10 +132,10 @@ def _colmap(bundle: str, width: int, q: mp.Queue) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _run(target, bundle: str, width: int) -> dict | str:
+def _run(target, bundle: str, width: int, *extra) -> dict | str:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=target, args=(bundle, width, q))
+    p = ctx.Process(target=target, args=(bundle, width, q, *extra))
     p.start()
     try:
         res = q.get(timeout=1800)
@@ -170,6 +181,7 @@ def main() -> None:
     ap.add_argument("bundles", nargs="*", type=Path, default=[DEFAULT])
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--no-colmap", action="store_true")
+    ap.add_argument("--no-previous", action="store_true", help="skip the classical baseline with the previous defaults")
     args = ap.parse_args()
     try:
         import pycolmap  # noqa: F401
@@ -180,6 +192,8 @@ def main() -> None:
     for bundle in args.bundles:
         print(f"{bundle} (working width {args.width})")
         _report("classical", bundle, _run(_ours, str(bundle), args.width))
+        if not args.no_previous:
+            _report("prev", bundle, _run(_ours, str(bundle), args.width, PREVIOUS))
         if have_colmap:
             _report("pycolmap", bundle, _run(_colmap, str(bundle), args.width))
 

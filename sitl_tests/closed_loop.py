@@ -31,12 +31,12 @@ from mission.mavlink_env import mavlink2 as mavlink
 from mission.sim.background import SimThread
 from mission.sim.camera import load_scene_view
 from mission.sim.config import SimConfig
+from mission.sim.synth.generate import SynthParams, synthesize
 from mission.sim.truth import default_truth_dir
 from mission.sim_truth import attach_sim_truth, oracle_pipeline
 from perception.bundle import read_bundle
 from perception.config import Config
 from perception.groundtruth import read_poses_csv, read_terrain
-from mission.sim.synth.generate import SynthParams, synthesize
 from planner.zone_metrics import footprint_safe_in_truth, zone_metrics_from_report
 from sitl_tests.conftest import gcs, wait_until
 from sitl_tests.netutil import free_udp_port

@@ -1,4 +1,8 @@
-"""`dropzone demo` end to end: scene, sim, daemon and ground station over loopback MAVLink; outputs on disk."""
+"""`dropzone demo` end to end: scene, sim, daemon and ground station over loopback MAVLink; outputs on disk.
+
+The demo's default runs the CPU perception backends on the captured frames: its selected zone must
+be safe in the scene's ground truth and reachable from the entrance there.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +13,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from perception.groundtruth import read_terrain
+from planner.zone_metrics import zone_metrics_from_report
 
 pytestmark = [pytest.mark.sitl, pytest.mark.slow, pytest.mark.timeout(300)]
 
@@ -35,4 +43,10 @@ def test_demo_flies_the_uploaded_mission_and_writes_the_report(tmp_path):
     plan = json.loads((run_dir / "mission.plan").read_text())
     assert report["stopped_after"] == "trajectory"
     assert len(plan["mission"]["items"]) == len(report["mission"]["items"])
+    assert report["backend"] == {"reconstruction": "classical", "segmentation": "classical"}
+    assert "perception      : reconstruction classical, segmentation classical" in text
+    scene = out / "scene" / "groundtruth"
+    entrance = np.asarray(json.loads((scene / "scene.json").read_text())["entrance"]["xyz"], dtype=np.float64)
+    metrics = zone_metrics_from_report(report, read_terrain(scene / "terrain.npz"), entrance)
+    assert metrics["zone_safe"] is True and metrics["zone_reachable"] is True, metrics
     print(f"\ndemo wall time {wall:.1f} s")

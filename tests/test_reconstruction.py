@@ -13,8 +13,8 @@ from perception.backends.classical.pair_geometry import verify_pair
 from perception.config import ReconstructionConfig
 from perception.errors import InputError, ReconstructionFailed
 from perception.eval_depth import depth_metrics
-from perception.resample import resize_nearest
 from perception.reconstruction import BACKENDS, backend_names, reconstruct
+from perception.resample import resize_nearest
 from perception.trajectory_metrics import align_sim3, ate, path_length_m
 from perception.types import Frame
 from tests.recon_synth import make_tiny_scene
