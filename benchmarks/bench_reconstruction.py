@@ -150,6 +150,7 @@ def _run(target, bundle: str, width: int, *extra) -> dict | str:
 def _report(name: str, bundle: Path, res: dict | str) -> None:
     from perception.eval_depth import depth_metrics
     from perception.groundtruth import read_depth, read_poses_csv
+    from perception.resample import resize_nearest
     from perception.trajectory_metrics import align_sim3, ate, match_by_index, path_length_m
 
     if isinstance(res, str):
@@ -170,8 +171,9 @@ def _report(name: str, bundle: Path, res: dict | str) -> None:
         s = align_sim3(T_e, T_g).s
         gt = np.stack([read_depth(depth_dir / f"{i:06d}.npy") for i in res["index"]])
         m = depth_metrics(res["depth"] * s, res["conf"], gt)
-        rel = np.abs(res["depth"] * s - gt) / np.where(gt > 0, gt, 1.0)
-        good = float(np.mean((rel < 0.05) & (gt > 0) & (res["depth"] > 0)))
+        d = resize_nearest(res["depth"], *gt.shape[1:]) * s  # compared at the truth's pixels
+        rel = np.abs(d - gt) / np.where(gt > 0, gt, 1.0)
+        good = float(np.mean((rel < 0.05) & (gt > 0) & (d > 0)))
         print(f"  {'':10s} depth AbsRel {m['depth_absrel']:.4f}  δ<1.25 {m['depth_delta1']:.4f}  "
               f"conf≥0.5 coverage {m['depth_conf_coverage']:.3f}  pixels with rel. error < 5%: {good:.3f}")
 

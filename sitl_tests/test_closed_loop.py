@@ -7,8 +7,8 @@ wrote, truth matched by pixels) → zones → DDTO trajectory → mission upload
 sim flies it → the vehicle ends hovering over the selected zone, which is safe in the scene's
 ground truth and has a UGV path to the entrance.  On a culvert and a vent scene, and the culvert
 again with 20 % packet loss on the companion link.  240x180 frames, ~16 per survey.  One more loop
-runs the real CPU perception backends (classical reconstruction and segmentation) on 320x240
-frames instead of the oracle.
+runs the real CPU perception backends (classical reconstruction and segmentation) on the captured
+frames instead of the oracle, over a longer capture.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ async def test_closed_loop_with_20_percent_packet_loss(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(420)
 async def test_closed_loop_with_cpu_perception_selects_a_safe_reachable_zone(tmp_path):
-    res = await fly_closed_loop(tmp_path, "culvert", oracle=None, frame_size=(320, 240), pipeline_timeout_s=300.0,
+    res = await fly_closed_loop(tmp_path, "culvert", oracle=None, survey_s=14.0, pipeline_timeout_s=300.0,
                                 flight_timeout_s=60.0)
     assert res.trigger is not None and res.trigger.ok, (res.trigger, res.summary)
     metrics = check_outcome(res, res.scene, hover_height_m=HOVER_HEIGHT_M,
