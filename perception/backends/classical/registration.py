@@ -189,13 +189,13 @@ def _normalise(state: SfMState, gauge: int) -> None:
     state.points = state.points @ Rg.T + tg
 
 
-def _choose_initial_pair(pairs: list[PairGeometry], params: RegistrationParams) -> PairGeometry | None:
-    if not pairs:
-        return None
-    good = [p for p in pairs if p.median_angle_deg >= params.min_init_angle_deg]
-    if good:
-        return max(good, key=lambda p: (p.n_inliers * min(p.median_angle_deg, 8.0), -p.i))
-    return max(pairs, key=lambda p: p.median_angle_deg)
+def _initial_pairs(pairs: list[PairGeometry], params: RegistrationParams) -> list[PairGeometry]:
+    """Candidate initial pairs, best first (inliers x parallax, then parallax alone)."""
+    good = sorted((p for p in pairs if p.median_angle_deg >= params.min_init_angle_deg),
+                  key=lambda p: (-p.n_inliers * min(p.median_angle_deg, 8.0), p.i))
+    rest = sorted((p for p in pairs if p.median_angle_deg < params.min_init_angle_deg),
+                  key=lambda p: -p.median_angle_deg)
+    return good + rest
 
 
 def register_incremental(n_images: int, K: np.ndarray, tr: Tracks, pairs: list[PairGeometry],
@@ -204,17 +204,22 @@ def register_incremental(n_images: int, K: np.ndarray, tr: Tracks, pairs: list[P
     """Register as many images as possible; returns the state and the gauge image."""
     state = SfMState(n_images, K.astype(np.float64))
     state.init_arrays(tr.n_tracks)
-    init = _choose_initial_pair(pairs, params)
-    if init is None or tr.n_tracks == 0:
+    if tr.n_tracks == 0:
         return state, -1
-    i, j = init.i, init.j
-    state.registered[[i, j]] = True
-    state.R[j], state.t[j] = init.R, init.t
-    n_pts = triangulate(state, tr, params)
-    log.info("initial pair %d-%d (%s, %d inliers, %.1f deg): %d points", i, j, init.model, init.n_inliers,
-             init.median_angle_deg, n_pts)
-    if n_pts < params.min_pnp_inliers:
-        state.registered[:] = False
+    # A pair can verify without a usable baseline (a hovering camera that only yaws gives an E of
+    # noise): when the best one triangulates too few points, the next candidates are tried.
+    for init in _initial_pairs(pairs, params)[:8]:
+        i, j = init.i, init.j
+        state.init_arrays(tr.n_tracks)
+        state.registered[[i, j]] = True
+        state.R[j], state.t[j] = init.R, init.t
+        n_pts = triangulate(state, tr, params)
+        log.info("initial pair %d-%d (%s, %d inliers, %.1f deg): %d points", i, j, init.model, init.n_inliers,
+                 init.median_angle_deg, n_pts)
+        if n_pts >= params.min_pnp_inliers:
+            break
+    else:
+        state.init_arrays(tr.n_tracks)
         return state, -1
     run_ba(state, tr, params, gauge=i)
     next_ba = 4
