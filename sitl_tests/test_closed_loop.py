@@ -64,6 +64,7 @@ async def test_closed_loop_with_cpu_perception_selects_a_safe_reachable_zone(tmp
     res = await fly_closed_loop(tmp_path, "culvert", oracle=None, survey_s=14.0, pipeline_timeout_s=300.0,
                                 flight_timeout_s=60.0)
     assert res.trigger is not None and res.trigger.ok, (res.trigger, res.summary)
-    metrics = check_outcome(res, res.scene, hover_height_m=HOVER_HEIGHT_M,
+    # frame stamps: the capture is the oracle loops' subject (1.5 m there); this loop checks perception
+    metrics = check_outcome(res, res.scene, hover_height_m=HOVER_HEIGHT_M, max_stamp_err_m=2.5,
                             backend={"reconstruction": "classical", "segmentation": "classical"})
     _report("culvert, CPU perception", res, metrics)
