@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 
 from perception.bundle import read_camera
-from perception.errors import InputError
 from perception.eval_depth import depth_metrics
 from perception.eval_segmentation import entrance_error_m, id_consistency, keyframe_ratio, mean_iou, region_ids
 from perception.eval_traversability import evaluate_traversability, seen_cells
@@ -25,6 +24,7 @@ from perception.groundtruth import (
     scene_entrance_xyz,
 )
 from perception.maps_io import load_maps_npz
+from perception.resample import resize_nearest
 from planner.zone_metrics import zone_group
 
 __all__ = [
@@ -85,8 +85,8 @@ def segmentation_group(inputs: EvalInputs) -> dict[str, MetricValue]:
         return out
     idx, classes, instances = idx[have], classes[have], instances[have]
     labels = np.stack([read_label(gt / "labels" / f"{int(i):06d}.png") for i in idx])
-    if labels.shape != classes.shape:
-        raise InputError(f"{gt / 'labels'}: label images {labels.shape[1:]} vs segmentation {classes.shape[1:]}")
+    if classes.shape[1:] != labels.shape[1:]:  # maps are kept at the segmentation's working resolution
+        classes, instances = (resize_nearest(m, *labels.shape[1:]) for m in (classes, instances))
     out["miou"] = mean_iou(classes, labels)
     depth_dir, camera, poses = gt / "depth", gt.parent / "camera.json", gt / "poses.csv"
     if not (depth_dir.is_dir() and camera.is_file() and poses.is_file() and (gt / "terrain.npz").is_file()):

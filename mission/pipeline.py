@@ -9,8 +9,9 @@ Everything the run produces is written under ``out_dir`` atomically.
 from __future__ import annotations
 
 import logging
+import resource
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ from perception.errors import DropzoneError, InputError, NoSafeZone, ScaleUnobse
 from perception.groundtruth import read_depth, read_label, read_poses_csv, write_poses_csv
 from perception.maps_io import save_maps_npz
 from perception.traversability import traversability_map
-from perception.types import MissionPlan, Reconstruction, SemanticCloud, TraversabilityMap
+from perception.types import Frame, MissionPlan, Reconstruction, SemanticCloud, TraversabilityMap
 from planner.zones import rank_zones
 from planner.zones_io import write_zones_geojson, zone_settings, zones_report
 
@@ -74,12 +75,30 @@ class _Run:
         finally:
             self.timings[name] = round(time.perf_counter() - t0, 4)
             self.report["timings_s"] = dict(self.timings)
+            # the process's peak so far (Linux: KiB), so a stage that grows memory shows where
+            self.report.setdefault("peak_rss_mb", {})[name] = round(
+                resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         self.stopped = name
         self.progress(name, 1.0)
-        log.info("%s done in %.2f s", name, self.timings[name])
+        log.info("%s done in %.2f s (peak RSS %.0f MB)", name, self.timings[name], self.report["peak_rss_mb"][name])
 
 
 # ---------------------------------------------------------------- stages
+
+
+class _LazyFrames(Sequence[Frame]):
+    """Frames of a bundle decoded on access, so no stage holds every full-size image at once."""
+
+    def __init__(self, bundle: SurveyBundle, positions: list[int]) -> None:
+        self._bundle, self._positions = bundle, positions
+
+    def __len__(self) -> int:
+        return len(self._positions)
+
+    def __getitem__(self, k):  # type: ignore[override]  # int or slice, as a list
+        if isinstance(k, slice):
+            return _LazyFrames(self._bundle, self._positions[k])
+        return self._bundle.load_frame(self._positions[k])
 
 
 def _ground_truth_geometry(bundle: SurveyBundle) -> Reconstruction:
@@ -110,7 +129,7 @@ def _ground_truth_labels(bundle: SurveyBundle) -> np.ndarray:
 def _reconstruct(run: _Run) -> Reconstruction:
     from perception.reconstruction import reconstruct
 
-    frames = list(run.bundle.iter_frames())
+    frames = _LazyFrames(run.bundle, list(range(len(run.bundle.frames))))
     cfg = run.config.reconstruction
     return reconstruct(frames, run.bundle.camera, backend=cfg.backend, config=cfg,
                        progress=lambda f, message="": run.progress("reconstruct", f))
@@ -147,14 +166,16 @@ def _segment(run: _Run, recon: Reconstruction) -> SemanticCloud:
 
     cfg = run.config.segmentation
     keep = {int(i) for i in recon.frame_indices[recon.registered]}
-    frames = [f for f in run.bundle.iter_frames() if f.index in keep]
+    frames = _LazyFrames(run.bundle, [k for k, f in enumerate(run.bundle.frames) if f.index in keep])
     seg = segment(frames, cfg, progress=lambda f: run.progress("segment", 0.8 * f), recon=recon)
     atomic.write_npz(run.out / "segmentation.npz", frame_indices=seg.frame_indices, keyframes=seg.keyframes,
                      class_maps=seg.class_maps().astype(np.uint8), instance_maps=seg.instance_maps,
                      n_frames=np.int64(len(run.bundle.frames)))
+    lifted = lift_segmentation(recon, seg, cfg.voxel_m, min_conf=cfg.min_depth_conf)
     run.report["segmentation"] = {"backend": seg.backend, "keyframes": len(seg.keyframes), "frames": len(seg),
-                                  "instances": seg.n_instances}
-    return lift_segmentation(recon, seg, cfg.voxel_m, min_conf=cfg.min_depth_conf).cloud
+                                  "instances": seg.n_instances, "map_size": list(seg.instance_maps.shape[1:]),
+                                  "voxel_m": lifted.voxel_m}
+    return lifted.cloud
 
 
 def _targets(

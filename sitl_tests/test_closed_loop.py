@@ -8,7 +8,9 @@ sim flies it → the vehicle ends hovering over the selected zone, which is safe
 ground truth and has a UGV path to the entrance.  On a culvert and a vent scene, the culvert again
 with the read-back served strictly in sequence (as PX4 and MAVSDK serve it), and with 20 % packet
 loss on the companion link.  240x180 frames, ~16 per survey.  The sim stores the mission as
-ArduCopter does (folded frames, centimetre altitudes, rewritten parameters).
+ArduCopter does (folded frames, centimetre altitudes, rewritten parameters).  One more loop runs
+the real CPU perception backends (classical reconstruction and segmentation) on the captured
+frames instead of the oracle, over a longer capture.
 """
 
 from __future__ import annotations
@@ -56,3 +58,15 @@ async def test_closed_loop_with_20_percent_packet_loss(tmp_path):
     metrics = check_outcome(res, res.scene, hover_height_m=HOVER_HEIGHT_M)
     _report("culvert, 20% loss", res, metrics)
     assert res.times["total"] < 60.0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+async def test_closed_loop_with_cpu_perception_selects_a_safe_reachable_zone(tmp_path):
+    res = await fly_closed_loop(tmp_path, "culvert", oracle=None, survey_s=14.0, pipeline_timeout_s=300.0,
+                                flight_timeout_s=60.0)
+    assert res.trigger is not None and res.trigger.ok, (res.trigger, res.summary)
+    # frame stamps: the capture is the oracle loops' subject (1.5 m there); this loop checks perception
+    metrics = check_outcome(res, res.scene, hover_height_m=HOVER_HEIGHT_M, max_stamp_err_m=2.5,
+                            backend={"reconstruction": "classical", "segmentation": "classical"})
+    _report("culvert, CPU perception", res, metrics)

@@ -78,6 +78,41 @@ def test_uncovered_pixels_are_unknown_and_voxels_bound_points() -> None:
     assert (c.class_id[c.instance_id == -1] == 0).all()
 
 
+def test_maps_at_another_resolution_than_depth_label_the_pixels_they_cover() -> None:
+    # depth 8 x 12 (as a reconstruction keeps it), maps 4 x 6 (the segmentation's working size)
+    prim = np.full((1, 4, 6), 0)
+    prim[0, :, 3:] = 1
+    depth = np.full((1, 8, 12), 5.0, np.float32)
+    lifted = lift_segmentation(_recon(depth, np.ones_like(depth)), _seg(prim, np.full_like(prim, -1), _probs()),
+                               voxel_m=0.01, stride=1)
+    c = lifted.cloud
+    assert len(c) == 96
+    u = np.round((c.xyz[:, 0] / 5.0) * 10 + 11 / 2).astype(int)  # depth pixel column
+    assert (c.instance_id[u < 6] == 0).all() and (c.instance_id[u >= 6] == 1).all()
+
+
+def test_default_stride_bounds_points_per_frame() -> None:
+    prim = np.zeros((2, 6, 8))
+    depth = np.full((2, 60, 80), 5.0, np.float32)
+    seg = _seg(prim, np.full_like(prim, -1), _probs())
+    lifted = lift_segmentation(_recon(depth, np.ones_like(depth)), seg, voxel_m=0.001, max_points_per_frame=1200)
+    assert lifted.points_in == 2 * 30 * 40  # stride 2: 1200 points per frame
+    assert lift_segmentation(_recon(depth, np.ones_like(depth)), seg, voxel_m=0.001).points_in == 2 * 60 * 80
+
+
+def test_voxel_budget_coarsens_exactly() -> None:
+    # 20 x 20 pixels 0.5 m apart at depth 5 (f = 10): 400 voxels of 0.5 m, but a budget of 150
+    prim = np.zeros((1, 20, 20))
+    depth = np.full((1, 20, 20), 5.0, np.float32)
+    seg = _seg(prim, np.full_like(prim, -1), _probs())
+    lifted = lift_segmentation(_recon(depth, np.ones_like(depth)), seg, voxel_m=0.5, stride=1, max_voxels=150)
+    assert lifted.voxel_m == 1.0 and len(lifted.cloud) == 100 and lifted.points_in == 400
+    # each 1 m voxel holds two pixel columns at x = -4.75 + 0.5 k: their mean is on the half metre
+    assert sorted(set(np.round(lifted.cloud.xyz[:, 0], 6).tolist())) == [k + 0.5 for k in range(-5, 5)]
+    assert (lifted.cloud.instance_id == 0).all() and np.allclose(lifted.cloud.class_prob[:, 3], 1.0)
+    assert lift_segmentation(_recon(depth, np.ones_like(depth)), seg, voxel_m=0.5, stride=1).voxel_m == 0.5
+
+
 def test_lifting_bad_input() -> None:
     depth = np.ones((1, 4, 4), np.float32)
     seg = _seg(np.zeros((1, 4, 4)), np.full((1, 4, 4), -1), _probs())
@@ -85,8 +120,8 @@ def test_lifting_bad_input() -> None:
         lift_segmentation(_recon(depth, depth, metric=False), seg, 0.1)
     with pytest.raises(InputError, match="no registered"):
         lift_segmentation(_recon(np.zeros_like(depth), depth), seg, 0.1)
-    with pytest.raises(InputError, match="maps"):
-        lift_segmentation(_recon(np.ones((1, 5, 5), np.float32), np.ones((1, 5, 5), np.float32)), seg, 0.1)
+    with pytest.raises(InputError, match="aspect"):
+        lift_segmentation(_recon(np.ones((1, 4, 8), np.float32), np.ones((1, 4, 8), np.float32)), seg, 0.1)
     with pytest.raises(InputError, match="class probabilities"):
         _seg(np.full((1, 4, 4), 5), np.full((1, 4, 4), -1), _probs())
 

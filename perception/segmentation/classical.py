@@ -1,13 +1,18 @@
 """The ``classical`` segmentation backend: CPU only, no downloaded weights.
 
-Frames are processed at ``working_scale`` of their size: graph-based colour regions
+Frames are processed at ``working_scale`` of their size, but at most ``max_working_px`` pixels
+(:meth:`ClassicalParams.scale_for`): graph-based colour regions
 (:mod:`~perception.segmentation.proposals`) are the proposals, DIS optical flow with
 forward–backward consistency (:mod:`~perception.segmentation.flow`) carries the instances from
 frame to frame, and :mod:`~perception.segmentation.discovery` decides keyframes and new
 instances.  Each instance's class probabilities are the pixel-weighted mean of the terrain
 classifier's output over the keyframes where it is visible.  When a metric reconstruction is
 given, the classifier also sees each region's height above the local ground
-(:mod:`~perception.segmentation.height_cues`).  Maps are returned at full size.
+(:mod:`~perception.segmentation.height_cues`).  Maps are returned at the working resolution.
+
+Memory and time per frame are bounded by ``max_working_px``, whatever the frames' size: the
+working images, the label layers (N, 2, h, w) int32 and one keyframe's proposal masks
+(M, h, w) bool are all at the working resolution; height cues are cached for keyframes only.
 """
 
 from __future__ import annotations
@@ -23,25 +28,13 @@ from perception.errors import InputError
 from perception.segmentation.discovery import Discovery, DiscoveryParams, Proposer, discover
 from perception.segmentation.flow import ChainedFlowPropagator
 from perception.segmentation.height_cues import HeightCueParams, HeightCues, recon_height_cues
-from perception.segmentation.masks import Proposals, resize_labels
+from perception.segmentation.masks import Proposals
 from perception.segmentation.proposals import RegionProposer
 from perception.segmentation.result import N_CLASSES, SegmentationResult
 from perception.segmentation.terrain_classifier import TerrainClassifier, load_classifier
 from perception.types import Frame, Reconstruction
 
-__all__ = ["ClassicalParams", "ClassicalBackend", "working_image", "instance_class_probs", "frame_size"]
-
-
-def frame_size(frames: Sequence[Frame]) -> tuple[int, int]:
-    """(H, W) shared by every frame; no frames or mixed sizes are an :class:`InputError`."""
-    if len(frames) == 0:
-        raise InputError("segmentation: no frames")
-    H, W = frames[0].image.shape[:2]
-    for f in frames:
-        if f.image.shape[:2] != (H, W):
-            raise InputError(f"segmentation: frame {f.index} is {f.image.shape[1]}x{f.image.shape[0]}, "
-                             f"the first frame {W}x{H}")
-    return H, W
+__all__ = ["ClassicalParams", "ClassicalBackend", "working_image", "working_images", "instance_class_probs"]
 
 
 @dataclass(frozen=True)
@@ -55,12 +48,20 @@ class ClassicalParams:
     height: HeightCueParams = field(default_factory=HeightCueParams)
     #: class maps give unexplained pixels this close (processed pixels) to an instance its class
     fill_radius_px: float = 16.0
+    #: upper bound on the working image's pixels (320 x 240): bounds time and memory per frame
+    max_working_px: int = 320 * 240
 
     def __post_init__(self) -> None:
         if not 0.05 <= self.working_scale <= 1.0:
             raise InputError(f"classical segmentation: working_scale must be in [0.05, 1], got {self.working_scale}")
+        if self.max_working_px < 64:
+            raise InputError(f"classical segmentation: max_working_px must be >= 64, got {self.max_working_px}")
         if self.fill_radius_px < 0:
             raise InputError(f"classical segmentation: fill_radius_px must be >= 0, got {self.fill_radius_px}")
+
+    def scale_for(self, height: int, width: int) -> float:
+        """Working scale of (height, width) frames: ``working_scale``, lowered to fit ``max_working_px``."""
+        return min(self.working_scale, (self.max_working_px / float(height * width)) ** 0.5)
 
 
 def working_image(image: np.ndarray, scale: float) -> np.ndarray:
@@ -70,6 +71,26 @@ def working_image(image: np.ndarray, scale: float) -> np.ndarray:
     H, W = image.shape[:2]
     size = (max(8, round(W * scale)), max(8, round(H * scale)))
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def working_images(frames: Sequence[Frame], params: ClassicalParams) -> tuple[list[np.ndarray], list[int]]:
+    """Each frame at the working resolution and its bundle index, in one pass over ``frames``
+    (a lazy sequence decodes each frame once; only the working images are kept).  No frames
+    or mixed sizes are an :class:`InputError`."""
+    if len(frames) == 0:
+        raise InputError("segmentation: no frames")
+    small: list[np.ndarray] = []
+    indices: list[int] = []
+    size: tuple[int, int] | None = None
+    for f in frames:
+        H, W = f.image.shape[:2]
+        if size is None:
+            size = (H, W)
+        elif (H, W) != size:
+            raise InputError(f"segmentation: frame {f.index} is {W}x{H}, the first frame {size[1]}x{size[0]}")
+        small.append(working_image(f.image, params.scale_for(H, W)))
+        indices.append(f.index)
+    return small, indices
 
 
 def instance_class_probs(disc: Discovery, images: Sequence[np.ndarray], classifier: TerrainClassifier,
@@ -116,16 +137,15 @@ class ClassicalBackend:
                 recon: Reconstruction | None = None) -> SegmentationResult:
         """Segment ``frames`` (all one size); a metric ``recon`` (matched by frame index) adds
         height cues to the classifier, frames it lacks are classified by colour alone."""
-        H, W = frame_size(frames)
         p = self.params
-        small = [working_image(f.image, p.working_scale) for f in frames]
+        small, indices = working_images(frames, p)
         hw = small[0].shape[:2]
         min_conf = self.config.min_depth_conf
         cache: dict[int, HeightCues | None] = {}
 
         def cues(t: int) -> HeightCues | None:
             if t not in cache:
-                cache[t] = recon_height_cues(recon, frames[t].index, hw, p.height, min_conf)
+                cache[t] = recon_height_cues(recon, indices[t], hw, p.height, min_conf)
             return cache[t]
 
         propose_at = None
@@ -139,9 +159,7 @@ class ClassicalBackend:
         prop = ChainedFlowPropagator(p.flow_preset, p.fb_max_err_px)
         disc = discover(small, p.proposer, prop, self.discovery_params(), progress, len(small), propose_at)
         probs = instance_class_probs(disc, small, self.classifier, cues)
-        full = resize_labels(disc.layers, H, W)
         return SegmentationResult(
-            np.ascontiguousarray(full[:, 0]), np.ascontiguousarray(full[:, 1]), probs, disc.keyframes,
-            disc.uncovered_ratio, np.array([f.index for f in frames], np.int64), self.name,
-            p.fill_radius_px / p.working_scale,
+            np.ascontiguousarray(disc.layers[:, 0]), np.ascontiguousarray(disc.layers[:, 1]), probs, disc.keyframes,
+            disc.uncovered_ratio, np.array(indices, np.int64), self.name, p.fill_radius_px,
         )

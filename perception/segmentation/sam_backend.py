@@ -26,12 +26,11 @@ from perception.errors import InputError
 from perception.segmentation.classical import (
     ClassicalBackend,
     ClassicalParams,
-    frame_size,
     instance_class_probs,
-    working_image,
+    working_images,
 )
 from perception.segmentation.discovery import discover
-from perception.segmentation.masks import Proposals, resize_labels
+from perception.segmentation.masks import Proposals
 from perception.segmentation.result import SegmentationResult
 from perception.segmentation.sam2_propagation import Sam2VideoPropagator
 from perception.segmentation.sam_models import (
@@ -100,7 +99,8 @@ class SamProposer:
 
 def _with_proposer(params: ClassicalParams | None, proposer: SamProposer) -> ClassicalParams:
     base = params or ClassicalParams()
-    return ClassicalParams(base.working_scale, proposer, base.flow_preset, base.fb_max_err_px)  # type: ignore[arg-type]
+    return ClassicalParams(base.working_scale, proposer, base.flow_preset, base.fb_max_err_px,  # type: ignore[arg-type]
+                           max_working_px=base.max_working_px)
 
 
 class SamBackend(ClassicalBackend):
@@ -138,15 +138,13 @@ class Sam2Backend(ClassicalBackend):
     def segment(self, frames: Sequence[Frame], progress: Callable[[float], None] | None = None,
                 recon: Reconstruction | None = None) -> SegmentationResult:
         """Segment ``frames`` (all one size); ``recon`` is not needed by this backend."""
-        H, W = frame_size(frames)
         p = self.params
-        small = [working_image(f.image, p.working_scale) for f in frames]
+        small, indices = working_images(frames, p)
         with Sam2VideoPropagator(self.predictor, small) as prop:
             disc = discover(small, p.proposer, prop, self.discovery_params(), progress, len(small))
             self.last_prompts = prop.prompts
         probs = instance_class_probs(disc, small, self.classifier)
-        full = resize_labels(disc.layers, H, W)
         return SegmentationResult(
-            np.ascontiguousarray(full[:, 0]), np.ascontiguousarray(full[:, 1]), probs, disc.keyframes,
-            disc.uncovered_ratio, np.array([f.index for f in frames], np.int64), self.name,
+            np.ascontiguousarray(disc.layers[:, 0]), np.ascontiguousarray(disc.layers[:, 1]), probs, disc.keyframes,
+            disc.uncovered_ratio, np.array(indices, np.int64), self.name,
         )

@@ -3,17 +3,21 @@ plane-sweep depth with confidence, on the CPU and without model weights.
 
 Result conventions (same as every backend): ``T_wc`` camera-to-world in the first registered
 camera's frame (that camera is the identity), arbitrary scale (normalised so that the median
-depth of the sparse points seen by that camera is 1), ``metric=False``; ``K`` (3, 3) per frame in
-pixels of the frames as given; depth z along the optical axis and confidence in [0, 1], both at
-the frames' resolution (computed at ``config.working_width`` and resampled); unregistered frames
-have ``registered = False``, identity pose and zero depth/confidence.
+depth of the sparse points seen by that camera is 1), ``metric=False``; depth z along the optical
+axis and confidence in [0, 1] at the dense resolution (``config.working_width`` x
+``ClassicalParams.dense_scale`` wide), ``K`` (3, 3) per frame in pixels of those depth maps;
+unregistered frames have ``registered = False``, identity pose and zero depth/confidence.
+
+Memory is bounded by the working resolution, not the frames' size: one frame's image at a time
+while features are extracted (``frames`` may be a lazy sequence that decodes on access), then per
+frame its working-width gray image, features and dense depth (all O(frames x working pixels)).
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -21,7 +25,7 @@ import cv2
 import numpy as np
 
 from perception.backends.classical.confidence import ConfidenceParams, combine_confidence, consistency
-from perception.backends.classical.dense import SweepParams, choose_neighbours, plane_sweep
+from perception.backends.classical.dense import SweepParams, SweepResult, choose_neighbours, plane_sweep
 from perception.backends.classical.features import Features, extract_features, match_pair, select_pairs, to_gray
 from perception.backends.classical.pair_geometry import PairGeometry, verify_pair
 from perception.backends.classical.registration import RegistrationParams, register_incremental
@@ -64,33 +68,37 @@ def _working_size(camera: CameraModel, width: int) -> tuple[int, int]:
     return ww, wh
 
 
-def _check_frames(frames: list[Frame], camera: CameraModel) -> None:
-    if not frames:
-        raise ReconstructionFailed("no frames to reconstruct (need at least 3)")
-    for f in frames:
-        h, w = f.image.shape[:2]
-        if (w, h) != (camera.width, camera.height):
-            raise InputError(f"frame {f.index}: size {w}x{h} differs from the camera's {camera.width}x{camera.height}")
+def _check_frame(f: Frame, camera: CameraModel) -> None:
+    h, w = f.image.shape[:2]
+    if (w, h) != (camera.width, camera.height):
+        raise InputError(f"frame {f.index}: size {w}x{h} differs from the camera's {camera.width}x{camera.height}")
 
 
-def reconstruct_classical(frames: list[Frame], camera: CameraModel, config: ReconstructionConfig | None = None,
+def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: ReconstructionConfig | None = None,
                           progress: Progress | None = None, params: ClassicalParams | None = None) -> Reconstruction:
     """Poses, depth and confidence of ``frames`` taken by ``camera`` (see module docstring)."""
     cfg = config or ReconstructionConfig.model_validate({})
     prm = params or ClassicalParams()
     say = progress or (lambda f, m: None)
-    _check_frames(frames, camera)
     n = len(frames)
+    if n == 0:
+        raise ReconstructionFailed("no frames to reconstruct (need at least 3)")
     ww, wh = _working_size(camera, cfg.working_width)
     cam_w = camera.scaled(ww, wh)
     K = cam_w.K
     t0 = time.perf_counter()
 
+    def load(k: int) -> tuple[int, Features]:
+        f = frames[k]  # a lazy sequence decodes the frame here: one image per worker in memory
+        _check_frame(f, camera)
+        return f.index, extract_features(to_gray(f.image, ww, wh), prm.max_features)
+
     # OpenCV and BLAS release the GIL: two worker threads keep both cores busy.
+    indices: list[int] = []
     with ThreadPoolExecutor(max_workers=prm.threads) as pool:
         feats: list[Features] = []
-        for k, ft in enumerate(pool.map(lambda f: extract_features(to_gray(f.image, ww, wh), prm.max_features),
-                                        frames)):
+        for k, (index, ft) in enumerate(pool.map(load, range(n))):
+            indices.append(index)
             feats.append(ft)
             say(0.15 * (k + 1) / n, f"features {k + 1}/{n}")
     usable = np.array([len(ft) >= prm.min_features for ft in feats])
@@ -122,7 +130,7 @@ def reconstruct_classical(frames: list[Frame], camera: CameraModel, config: Reco
                                         lambda fr: say(0.4 + 0.2 * fr, "registration"))
     n_reg = int(state.registered.sum())
     if n_reg < 3:
-        bad = [frames[k].index for k in range(n) if not state.registered[k]]
+        bad = [indices[k] for k in range(n) if not state.registered[k]]
         reason = (f"{int((~usable).sum())} frames have fewer than {prm.min_features} features, "
                   f"{len(verified)} of {len(pairs)} pairs verified")
         raise ReconstructionFailed(f"only {n_reg} of {n} frames registered (need 3): {reason}; "
@@ -158,26 +166,31 @@ def reconstruct_classical(frames: list[Frame], camera: CameraModel, config: Reco
     depth_w = np.zeros((n, dh, dw), np.float32)
     stats = {}
     reg_idx = np.flatnonzero(state.registered)
-    for k, r in enumerate(reg_idx):
+
+    def sweep(r: int) -> tuple[np.ndarray, SweepResult, list[int]] | None:
         zr = zc[(img == r) & (zc > 0)]
         if len(zr) < 10:
-            continue
+            return None
         d_lo, d_hi = np.percentile(zr, [1, 99])
         d_lo, d_hi = d_lo * (1 - prm.depth_margin), d_hi * (1 + prm.depth_margin)
         nb = choose_neighbours(int(r), centres, view_dirs, state.registered, covis, float(np.median(zr)),
                                prm.sweep.n_neighbours)
         if not nb:
-            continue
+            return None
         R_nr = [state.R[c] @ state.R[r].T for c in nb]
         t_nr = [state.t[c] - R_nr[q] @ state.t[r] for q, c in enumerate(nb)]
         log.debug("frame %d: neighbours %s, depth %.3f..%.3f", r, nb, d_lo, d_hi)
         res = plane_sweep(gray_d[r], [gray_d[c] for c in nb], Kd, R_nr, t_nr, d_lo, d_hi, prm.sweep)
-        d = res.depth
-        if prm.median_filter > 1:
-            d = cv2.medianBlur(d, prm.median_filter)
-        depth_w[r] = np.where(res.textured, d, 0.0)
-        stats[r] = (res, nb)
-        say(0.6 + 0.3 * (k + 1) / len(reg_idx), f"depth {k + 1}/{len(reg_idx)}")
+        d = cv2.medianBlur(res.depth, prm.median_filter) if prm.median_filter > 1 else res.depth
+        return np.where(res.textured, d, 0.0), res, nb
+
+    # One frame's sweep per thread (OpenCV's remap and box filters release the GIL).
+    with ThreadPoolExecutor(max_workers=prm.threads) as pool:
+        for k, (r, out) in enumerate(zip(reg_idx, pool.map(sweep, reg_idx), strict=True)):
+            if out is not None:
+                depth_w[r], res, nb = out
+                stats[r] = (res, nb)
+            say(0.6 + 0.3 * (k + 1) / len(reg_idx), f"depth {k + 1}/{len(reg_idx)}")
 
     conf_w = np.zeros_like(depth_w)
     for r, (res, nb) in stats.items():
@@ -186,26 +199,18 @@ def reconstruct_classical(frames: list[Frame], camera: CameraModel, config: Reco
         conf_w[r] = combine_confidence(res.score, res.margin, res.textured & (depth_w[r] > 0), agree, checked,
                                        prm.confidence)
 
-    # Back to the frames' resolution.
-    H, W = camera.height, camera.width
-    depth = np.zeros((n, H, W), np.float32)
-    conf = np.zeros((n, H, W), np.float32)
-    for r in stats:
-        depth[r] = cv2.resize(depth_w[r], (W, H), interpolation=cv2.INTER_NEAREST)
-        conf[r] = cv2.resize(conf_w[r], (W, H), interpolation=cv2.INTER_LINEAR)
-    conf = np.clip(np.where(depth > 0, conf, 0.0), 0.0, 1.0)
+    # Depth stays at the resolution it was computed at (K below is in its pixels): memory is
+    # O(frames x dense pixels), independent of the frames' size.
+    conf_w = np.clip(np.where(depth_w > 0, conf_w, 0.0), 0.0, 1.0).astype(np.float32)
 
     T_wc = np.tile(np.eye(4), (n, 1, 1))
     T_wc[:, :3, :3] = np.transpose(state.R, (0, 2, 1))
     T_wc[:, :3, 3] = centres
     T_wc[~state.registered] = np.eye(4)
-    K_full = camera.K.copy()
-    K_full[0, 0] *= state.focal_factor
-    K_full[1, 1] *= state.focal_factor
     say(1.0, f"registered {n_reg}/{n}")
     log.info("classical reconstruction done in %.1f s", time.perf_counter() - t0)
     return Reconstruction(
-        T_wc=T_wc, K=np.repeat(K_full[None], n, axis=0), depth=depth, depth_conf=conf.astype(np.float32),
-        frame_indices=np.array([f.index for f in frames], dtype=np.int64), registered=state.registered.copy(),
+        T_wc=T_wc, K=np.repeat(Kd[None], n, axis=0), depth=depth_w, depth_conf=conf_w,
+        frame_indices=np.array(indices, dtype=np.int64), registered=state.registered.copy(),
         backend="classical", metric=False,
     )
