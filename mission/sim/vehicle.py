@@ -126,7 +126,6 @@ class SimVehicle:
         self._tasks: list[asyncio.Task[None]] = []
         self._upload_ep: Endpoint | None = None
         self._stop = asyncio.Event()
-        self.render_latency_s = 0.0
         if cfg.start_airborne:
             self.armed = True
             self.mode = COPTER_MODES["GUIDED"]
@@ -224,10 +223,9 @@ class SimVehicle:
                         len(self.mission.items), tuple(self.reached), self.frames.index if self.frames else 0,
                         self.surveying)
 
-    def T_world_camera(self, lookahead_s: float = 0.0) -> np.ndarray:
-        """Camera-to-world pose (4, 4), world ENU, ``lookahead_s`` wall seconds ahead at constant velocity."""
-        pos = self.pm.pos_ned_m + self.pm.vel_ned_m_s * self.cfg.speedup * lookahead_s
-        T_wb = make_pose(rotation_enu_from_ned(self.R_ned_frd), enu_from_ned(pos))
+    def T_world_camera(self) -> np.ndarray:
+        """Camera-to-world pose (4, 4), world ENU, now."""
+        T_wb = make_pose(rotation_enu_from_ned(self.R_ned_frd), enu_from_ned(self.pm.pos_ned_m))
         return T_wb @ self.view.camera.T_body_camera  # type: ignore[union-attr]
 
     # ================================================================ sending
@@ -804,9 +802,11 @@ class SimVehicle:
             if self.cfg.camera_only_airborne and (not self.armed or self.landed):
                 continue
             t0 = time.monotonic()
-            lookahead = self.render_latency_s
-            T_wc = self.T_world_camera(lookahead)
-            t_pose_wall = time.time() + lookahead
+            # The pose now, stamped now: the file appears once rendered, its mtime in the past
+            # (as a camera's exposure time precedes its delivery), so a slow render on a loaded
+            # machine delays a frame but never moves it.
+            T_wc = self.T_world_camera()
+            t_pose_wall = time.time()
             index = self.frames.index
             seed = self.cfg.seed * 100003 + index
             if self.frames.truth is not None:
@@ -816,7 +816,6 @@ class SimVehicle:
                 rgb = await asyncio.to_thread(self.view.render, T_wc, seed)
                 await asyncio.to_thread(self.frames.write, rgb, T_wc, t_pose_wall)
             took = time.monotonic() - t0
-            self.render_latency_s = took if index == 0 else 0.8 * self.render_latency_s + 0.2 * took
             if took > period:
                 next_t = time.monotonic()
 
