@@ -3,7 +3,9 @@
 Ground-station protocol (DESIGN.md): ``COMMAND_LONG`` ``MAV_CMD_USER_1`` (31010) addressed to
 (our system or 0 = broadcast, component 191 or 0) starts a survey: param1 survey seconds, param2 max frames (0 = no
 limit), param7 = 0 plan only, 1 upload the mission, 2 upload, switch to AUTO and start it.
-``MAV_CMD_USER_2`` (31011) cancels the running survey.  Answers: ``COMMAND_ACK`` ACCEPTED
+``MAV_CMD_USER_2`` (31011) with param1 = 0 cancels the running survey; with param1 = 1 it rejects a
+zone of the last uploaded plan in flight (param2 = its rank, 0 = the zone being approached; see
+"In-flight re-decision" below).  Answers: ``COMMAND_ACK`` ACCEPTED
 (``result_param2`` = survey id), then IN_PROGRESS with ``progress`` in %, then the final result
 (ACCEPTED, FAILED or CANCELLED); a survey already running → TEMPORARILY_REJECTED; a sender
 outside ``MissionConfig.gcs_system_ids`` → DENIED.  Stages are narrated with STATUSTEXT.
@@ -20,8 +22,20 @@ killed predecessor left active (:attr:`SurveyDaemon.interrupted`) — they are r
 never resumed or uploaded.  An autopilot reboot (``"reboot"`` link event) clears the odometry
 buffer and stops a running capture.
 
+In-flight re-decision: after a survey uploaded its mission the daemon keeps the whole DDTO plan
+(:attr:`SurveyDaemon.kept`: every branch).  ``reject(rank)`` — the ground station's reject command,
+MQTT ``cmd/reject`` or an onboard re-check — strikes a zone; when it is the one being approached the
+daemon plans from the latest odometry sample to the next zone: the precomputed branch while the
+vehicle is still on the part of its path that branch shares (:func:`planner.replan.branch_from_here`),
+else a fresh DDTO solve over the zones left (in the worker process), then uploads and verifies the
+new mission (the old one stays when that fails) and switches to AUTO again when the survey was asked
+to start it.  MAVLink answers: IN_PROGRESS, then ACCEPTED (``result_param2`` = the new zone's rank)
+or FAILED; a refusal (no plan kept, no zone left, unknown rank) is DENIED, a survey or re-decision
+running TEMPORARILY_REJECTED, each with a STATUSTEXT reason.  Every step is narrated (STATUSTEXT and
+:meth:`SurveyDaemon.add_redecision_listener`, which the MQTT bridge publishes on ``status``).
+
 Front ends other than MAVLink (the MQTT bridge) use the same :class:`SurveyDaemon`:
-``submit(request)``, ``cancel()`` and ``machine.add_listener(...)``; pass them as
+``submit(request)``, ``cancel()``, ``reject(rank)`` and ``machine.add_listener(...)``; pass them as
 ``front_ends`` (coroutine functions taking the daemon) to run inside the daemon's TaskGroup.
 """
 
@@ -34,10 +48,12 @@ import logging
 import math
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from mission.capture import CaptureStorageError, FrameSource, SurveyRecorder, require_frames
 from mission.link import LinkEvent, MavlinkLink
@@ -48,14 +64,16 @@ from mission.odometry_buffer import OdometryAssembler, OdometryBuffer
 from mission.signing import load_signing_key, signature_verdict
 from mission.state_machine import SubmitResult, SurveyMachine, SurveyRequest, SurveyState, SurveyStatus
 from mission.survey_state import InterruptedSurvey, SurveyStateFile, recover_interrupted
-from mission.upload import MissionClient
+from mission.upload import MissionClient, UploadReport
 from mission.worker import run_in_worker
 from perception.bundle import SurveyMeta
 from perception.config import Config
 from perception.errors import DropzoneError, InputError, UploadFailed
-from perception.types import CameraModel
+from perception.types import CameraModel, MissionPlan, Trajectory, Zone
+from planner.replan import branch_from_here, remaining_zones
 
-__all__ = ["SurveyDaemon", "MAV_CMD_SURVEY", "MAV_CMD_SURVEY_CANCEL", "default_pipeline", "request_from_command"]
+__all__ = ["SurveyDaemon", "MAV_CMD_SURVEY", "MAV_CMD_SURVEY_CANCEL", "CANCEL_PARAM_REJECT", "KeptPlan",
+           "RejectVerdict", "Redecision", "default_pipeline", "request_from_command", "solve_from_here"]
 
 log = logging.getLogger("dropzone.daemon")
 #: Extra sends of a survey's final COMMAND_ACK, seconds after the first (lossy links).
@@ -63,6 +81,10 @@ FINAL_ACK_REPEATS_S = (0.3, 1.0)
 
 MAV_CMD_SURVEY = mavlink.MAV_CMD_USER_1  # 31010
 MAV_CMD_SURVEY_CANCEL = mavlink.MAV_CMD_USER_2  # 31011
+#: param1 of MAV_CMD_USER_2 that means "reject a zone" (0 = cancel the survey, as before).
+CANCEL_PARAM_REJECT = 1.0
+#: Odometry older than this (s) is not "the vehicle's current state" for a re-decision.
+MAX_ODOMETRY_AGE_S = 2.0
 
 #: Pipeline stages that belong to PLANNING (the rest are PROCESSING).
 PLANNING_STAGES = ("zones", "ugv", "trajectory", "plan", "mission")
@@ -90,11 +112,96 @@ def request_from_command(msg: Any) -> SurveyRequest:
                          requester=f"{msg.get_srcSystem()}/{msg.get_srcComponent()}")
 
 
+def _mission_plan(traj: Trajectory, zone: Zone, config: Config) -> MissionPlan:
+    """The mission flying ``traj`` (from the vehicle's place) to the hover point over ``zone``."""
+    from planner.landing import HOVER_HOLD_S
+    from planner.waypoints import trajectory_waypoints
+
+    waypoints = trajectory_waypoints(traj, config.planner.waypoint_tolerance_m, hold_s=HOVER_HOLD_S)
+    return MissionPlan(waypoints=waypoints, action=config.mission.deploy_action, zone=zone)
+
+
+def solve_from_here(out_dir: Path, config: Config, pos_enu_m: Any, vel_enu_m_s: Any, zones: list[Zone],
+                    progress: Callable[[str, float], None] | None = None) -> Any:
+    """A fresh DDTO solve from the vehicle's state to ``zones`` on the survey's map (``OUT/maps.npz``).
+
+    Runs in the worker process (CasADi would hold the event loop); returns a
+    :class:`planner.replan.ReplanResult` (``contingency == "hold"`` when no zone can be reached).
+    """
+    from perception.maps_io import load_maps_npz
+    from planner.ddto import DDTOPlanner
+    from planner.replan import Replanner
+
+    if progress is not None:
+        progress("replan", 0.0)
+    tmap = load_maps_npz(Path(out_dir) / "maps.npz")
+    planner = DDTOPlanner(config.planner, k_max=len(zones))
+    result = Replanner(planner, tmap).replan(pos_enu_m, vel_enu_m_s, zones)
+    if progress is not None:
+        progress("replan", 1.0)
+    return result
+
+
 @dataclass
 class _Requester:
     system_id: int
     component_id: int
     survey_id: int
+
+
+@dataclass
+class KeptPlan:
+    """The DDTO plan behind the mission on the autopilot, for in-flight re-decision.
+
+    ``flown`` is the index of the branch the uploaded mission follows; ``rejected`` the zone ranks
+    struck so far.  Replaced whole by a fresh solve (its branches start at the vehicle's state then).
+    """
+
+    survey_id: int
+    ddto: Any  # planner.ddto.DDTOPlan
+    flown: int
+    out_dir: Path
+    origin: tuple[float, float, float]
+    start: bool
+    rejected: set[int] = field(default_factory=set)
+
+    @property
+    def zone(self) -> Zone:
+        return self.ddto.zones[self.flown]
+
+
+@dataclass(frozen=True)
+class RejectVerdict:
+    """The immediate answer to a reject: ``accepted`` (the re-decision runs, or ``done`` already when
+    a zone other than the approached one was struck), else ``reason``; ``busy`` marks a refusal
+    that a later try may not get."""
+
+    accepted: bool
+    rank: int = 0
+    reason: str = ""
+    busy: bool = False
+    done: bool = False
+
+
+@dataclass(frozen=True)
+class Redecision:
+    """One narrated step of a re-decision: ``kind`` "rejected" (planning), "switched" (new mission
+    verified), "failed" (old mission stays) or "struck" (a zone not being approached).
+
+    ``source`` "branch" (precomputed) or "solve" (fresh); ``elapsed_s`` from the reject to this step.
+    """
+
+    kind: str
+    text: str
+    rejected_rank: int
+    zone_rank: int | None
+    source: str = ""
+    elapsed_s: float = 0.0
+    by: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.kind in ("switched", "struck")
 
 
 class SurveyDaemon:
@@ -137,6 +244,12 @@ class SurveyDaemon:
         self._state_file: SurveyStateFile | None = None
         self._stop_capture = ""
         self.interrupted: list[InterruptedSurvey] = []
+        self.kept: KeptPlan | None = None
+        self.last_redecision: Redecision | None = None
+        self._redecision_listeners: list[Callable[[Redecision], None]] = []
+        self._reject_task: asyncio.Task | None = None
+        self._reject_requester: tuple[int, int] | None = None
+        self._reject_final: tuple[tuple[int, int], Callable[[], None]] | None = None
         self.refused: dict[str, int] = {}  # reason -> commands refused for it
         self._commands = link.subscribe({"COMMAND_LONG"}, self._addressed, maxsize=64)
         self.require_signing = self.cfg.signing_key_file is not None
@@ -150,6 +263,8 @@ class SurveyDaemon:
         """Start a survey (refused with ``reason="busy"`` while one runs)."""
         if self._tg is None:
             return SubmitResult(False, 0, "daemon not running")
+        if self._reject_task is not None and not self._reject_task.done():
+            return SubmitResult(False, 0, "re-deciding the zone")
         res = self.machine.submit(request)
         if res.accepted:
             self._survey_task = self._tg.create_task(self._run_survey(request, res.survey_id),
@@ -164,6 +279,138 @@ class SurveyDaemon:
         self._cancel_reason = reason
         task.cancel()
         return True
+
+    def add_redecision_listener(self, fn: Callable[[Redecision], None]) -> Callable[[], None]:
+        """Call ``fn`` with every step of a re-decision; returns the remover."""
+        self._redecision_listeners.append(fn)
+        return lambda: self._redecision_listeners.remove(fn)
+
+    def reject(self, rank: int = 0, reason: str = "", by: str = "onboard",
+               on_done: Callable[[Redecision], None] | None = None) -> RejectVerdict:
+        """Reject zone ``rank`` of the kept plan (0 = the one being approached) and re-decide.
+
+        The refusals are immediate (no plan kept, zone unknown or already struck, no zone left,
+        no current odometry, busy); an accepted rejection of the approached zone runs as a task
+        that ends in ``on_done`` with a "switched" or "failed" :class:`Redecision`.  ``reason``
+        and ``by`` (who rejected: "255/190", "mqtt:<id>", "onboard") go into the narration.
+        """
+        t0 = time.monotonic()
+        kept = self.kept
+        if self._tg is None:
+            return RejectVerdict(False, rank, "daemon not running", busy=True)
+        if self.machine.busy:
+            return RejectVerdict(False, rank, f"survey {self.machine.status.survey_id} is running", busy=True)
+        if self._reject_task is not None and not self._reject_task.done():
+            return RejectVerdict(False, rank, "a re-decision is already running", busy=True)
+        if kept is None:
+            return RejectVerdict(False, rank, "no plan kept: no survey has uploaded a mission")
+        if not (isinstance(rank, int) and rank >= 0):
+            return RejectVerdict(False, 0, f"zone rank must be a non-negative integer, got {rank!r}")
+        current = kept.zone.rank
+        rank = rank or current
+        ranks = [z.rank for z in kept.ddto.zones]
+        if rank in kept.rejected:
+            return RejectVerdict(False, rank, f"zone {rank} was already rejected")
+        if rank not in ranks:
+            return RejectVerdict(False, rank, f"zone {rank} is not in the kept plan (zones {ranks})")
+        why = f": {reason}" if reason else ""
+        if rank != current:  # a zone not being approached: strike it, the mission stays
+            kept.rejected.add(rank)
+            ev = Redecision("struck", f"zone {rank} rejected by {by}{why}; still to zone {current}", rank, current,
+                            elapsed_s=time.monotonic() - t0, by=by)
+            self._narrate(ev)
+            if on_done is not None:
+                on_done(ev)
+            return RejectVerdict(True, rank, done=True)
+        left = remaining_zones(kept.ddto, kept.rejected | {rank})
+        if not left:
+            return RejectVerdict(False, rank, f"no branch left: every zone of the plan ({ranks}) rejected")
+        state = self.odometry.latest
+        if state is None or time.monotonic() - state.t > MAX_ODOMETRY_AGE_S:
+            age = "none" if state is None else f"{time.monotonic() - state.t:.1f} s old"
+            return RejectVerdict(False, rank, f"no current odometry ({age})")
+        self._narrate(Redecision("rejected", f"zone {rank} rejected by {by}{why}; re-deciding", rank, None, by=by))
+        self._reject_task = self._tg.create_task(self._redecide(kept, rank, t0, by, on_done),
+                                                 name=f"redecide-zone-{rank}")
+        return RejectVerdict(True, rank)
+
+    def _narrate(self, ev: Redecision) -> None:
+        self.last_redecision = ev
+        sev = {"failed": mavlink.MAV_SEVERITY_ERROR, "rejected": mavlink.MAV_SEVERITY_WARNING}.get(
+            ev.kind, mavlink.MAV_SEVERITY_NOTICE)
+        log.info("re-decision: %s", ev.text)
+        self.link.statustext(f"dropzone: {ev.text}", sev)
+        for fn in list(self._redecision_listeners):
+            try:
+                fn(ev)
+            except Exception:  # a front end's bug must not stop the re-decision
+                log.exception("re-decision listener failed")
+
+    async def _redecide(self, kept: KeptPlan, rank: int, t0: float, by: str,
+                        on_done: Callable[[Redecision], None] | None) -> None:
+        """Plan from the vehicle's latest state to the next zone, upload + verify, restart AUTO if asked."""
+        try:
+            ev = await self._switch(kept, rank, t0, by)
+        except asyncio.CancelledError:
+            ev = Redecision("failed", f"re-decision after zone {rank} stopped (daemon stopping); old mission stays",
+                            rank, kept.zone.rank, elapsed_s=time.monotonic() - t0, by=by)
+            self._narrate(ev)
+            raise
+        except Exception as exc:  # noqa: BLE001 - a bug or a refusal: the old mission stays, said aloud
+            if not isinstance(exc, DropzoneError):
+                log.exception("re-decision after zone %d crashed", rank)
+            ev = Redecision("failed", f"zone {rank}: {type(exc).__name__}: {exc}; old mission stays", rank,
+                            kept.zone.rank, elapsed_s=time.monotonic() - t0, by=by)
+        self._narrate(ev)
+        if on_done is not None:
+            on_done(ev)
+
+    async def _switch(self, kept: KeptPlan, rank: int, t0: float, by: str) -> Redecision:
+        state = self.odometry.latest
+        if state is None:
+            raise InputError("odometry lost")
+        pos, vel = np.asarray(state.pos_enu_m, float), np.asarray(state.vel_enu_m_s, float)
+        left = remaining_zones(kept.ddto, kept.rejected | {rank})
+        nxt, _ = left[0]
+        sw = branch_from_here(kept.ddto, kept.flown, nxt, pos)
+        if sw is not None:
+            source, ddto, flown, traj = "branch", kept.ddto, sw.index, sw.trajectory
+        else:
+            res = await run_in_worker(solve_from_here, (kept.out_dir, self.config, pos, vel, [z for _, z in left]),
+                                      stage_budget_s=self.cfg.stage_budget_s)
+            if res.plan is None:
+                raise UploadFailed(f"no trajectory from here to zones {[z.rank for _, z in left]}: {res.reason}")
+            source, ddto, flown, traj = "solve", res.plan, 0, res.trajectory
+        zone = ddto.zones[flown]
+        plan = _mission_plan(traj, zone, self.config)
+        items, include_home, flavour = self._items(plan, kept.origin)
+        client = MissionClient(self.link, self.cfg.upload_item_timeout_s, self.cfg.upload_retries, "keep")
+        report: UploadReport = await client.upload_and_verify(items, skip_home=include_home)
+        self.last_upload = report
+        if not report.ok:
+            raise UploadFailed(f"upload of the mission to zone {zone.rank} failed: {report.error}; previous "
+                               f"mission {report.previous_mission}")
+        kept.rejected.add(rank)
+        if source == "solve":
+            kept.ddto = ddto
+        kept.flown = flown
+        dt = time.monotonic() - t0
+        if kept.start:
+            await client.start(flavour)
+        how = "precomputed branch" if source == "branch" else "fresh solve"
+        return Redecision("switched", f"zone {rank} rejected; mission to zone {zone.rank} ({how}) verified in "
+                          f"{dt:.1f} s", rank, zone.rank, source, dt, by)
+
+    def _items(self, plan: MissionPlan, origin: tuple[float, float, float]) -> tuple[list[Any], bool, str]:
+        """Mission items for ``plan`` as this autopilot stores them; (items, include_home, flavour)."""
+        ap = self.link.autopilot
+        flavour = ap.flavour if ap is not None else "generic"
+        include_home = flavour == "ardupilot"
+        link, cfg = self.link, self.cfg
+        items = plan_to_items(plan, origin, home_alt_m=link.home[2] if link.home else None,
+                              include_home=include_home, home=link.home, deploy_action=cfg.deploy_action,
+                              winch_length_m=cfg.winch_length_m)
+        return items, include_home, flavour
 
     async def run(self) -> None:
         """Recover interrupted surveys, then serve until cancelled."""
@@ -245,7 +492,15 @@ class SurveyDaemon:
                 self._refuse(src, comp, cmd, verdict if verdict != "bad signature" else
                              "bad signature (wrong key or replayed)")
                 return
+        if cmd == MAV_CMD_SURVEY_CANCEL and msg.param1 == CANCEL_PARAM_REJECT:
+            self._on_reject_command(msg)
+            return
         if cmd == MAV_CMD_SURVEY_CANCEL:
+            if msg.param1 != 0.0:
+                self._ack(src, comp, cmd, mavlink.MAV_RESULT_DENIED)
+                self.link.statustext(f"dropzone: param1 {msg.param1:g} of command 31011 is neither 0 (cancel) nor "
+                                     "1 (reject zone)", mavlink.MAV_SEVERITY_WARNING)
+                return
             ok = self.cancel(f"cancelled by {src}/{comp}")
             self._ack(src, comp, cmd, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_FAILED)
             return
@@ -273,6 +528,43 @@ class SurveyDaemon:
             return
         self._requester = _Requester(src, comp, res.survey_id)
         self._ack(src, comp, cmd, mavlink.MAV_RESULT_ACCEPTED, 0, res.survey_id)
+
+    def _on_reject_command(self, msg: Any) -> None:
+        """MAV_CMD_USER_2 with param1 = 1: reject zone param2 (0 = the one approached)."""
+        src, comp, cmd = msg.get_srcSystem(), msg.get_srcComponent(), msg.command
+        who = (src, comp)
+        if msg.confirmation > 0 and self._reject_requester == who:
+            if self._reject_task is not None and not self._reject_task.done():
+                self._ack(src, comp, cmd, mavlink.MAV_RESULT_IN_PROGRESS)  # a retransmission: still at it
+                return
+            if self._reject_final is not None and self._reject_final[0] == who:
+                self._reject_final[1]()
+                return
+        rank_f = msg.param2
+        if not (math.isfinite(rank_f) and rank_f >= 0 and float(rank_f).is_integer()):
+            self._ack(src, comp, cmd, mavlink.MAV_RESULT_DENIED)
+            self.link.statustext(f"dropzone: reject refused: param2 (zone rank) must be a non-negative integer, "
+                                 f"got {rank_f}", mavlink.MAV_SEVERITY_WARNING)
+            return
+
+        def done(ev: Redecision) -> None:
+            result = mavlink.MAV_RESULT_ACCEPTED if ev.ok else mavlink.MAV_RESULT_FAILED
+            send = functools.partial(self._ack, src, comp, cmd, result, 100, ev.zone_rank or 0)
+            self._reject_final = (who, send)
+            send()
+            with contextlib.suppress(RuntimeError):
+                loop = asyncio.get_running_loop()
+                for delay_s in FINAL_ACK_REPEATS_S:
+                    loop.call_later(delay_s, send)
+
+        self._reject_requester = who
+        verdict = self.reject(int(rank_f), by=f"{src}/{comp}", on_done=done)
+        if not verdict.accepted:
+            self._ack(src, comp, cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED if verdict.busy
+                      else mavlink.MAV_RESULT_DENIED, 0, verdict.rank)
+            self.link.statustext(f"dropzone: reject refused: {verdict.reason}", mavlink.MAV_SEVERITY_WARNING)
+        elif not verdict.done:
+            self._ack(src, comp, cmd, mavlink.MAV_RESULT_IN_PROGRESS, 0, verdict.rank)
 
     # ------------------------------------------------------------------ state machine listener
 
@@ -350,6 +642,7 @@ class SurveyDaemon:
             bundle_dir.mkdir(parents=True, exist_ok=False)
         except OSError as exc:
             raise CaptureStorageError(f"cannot create survey folder {bundle_dir}: {exc.strerror or exc}") from exc
+        self.kept = None  # a new survey replaces the plan behind the old mission
         self._state_file = SurveyStateFile(bundle_dir, survey_id)
         self._state_file.write("CAPTURING", stage="capture", message="capturing", request=dict(request.__dict__))
         self._stop_capture = ""
@@ -403,12 +696,7 @@ class SurveyDaemon:
         origin = result.origin or link.origin
         if origin is None:
             raise InputError("no vehicle origin (GPS_GLOBAL_ORIGIN not received, none in the bundle)")
-        ap = link.autopilot
-        flavour = ap.flavour if ap is not None else "generic"
-        include_home = flavour == "ardupilot"
-        items = plan_to_items(result.plan, origin, home_alt_m=link.home[2] if link.home else None,
-                              include_home=include_home, home=link.home, deploy_action=cfg.deploy_action,
-                              winch_length_m=cfg.winch_length_m)
+        items, include_home, flavour = self._items(result.plan, origin)
         summary["mission"] = {"items": len(items), "action": cfg.deploy_action}
         if not request.upload:
             m.finish(summary, f"mission of {len(items)} items planned; upload not requested")
@@ -421,6 +709,9 @@ class SurveyDaemon:
         if not report.ok:
             raise UploadFailed(f"{report.error}; previous mission {report.previous_mission}")
         link.statustext(f"dropzone {survey_id}: mission of {len(items)} items uploaded and verified")
+        ddto = getattr(result, "ddto", None)
+        if ddto is not None and len(ddto.zones) > 0:
+            self.kept = KeptPlan(survey_id, ddto, 0, Path(result.out_dir), origin, request.start)
         if request.start:
             await client.start(flavour)
             summary["started"] = True

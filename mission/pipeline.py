@@ -48,6 +48,9 @@ class SurveyResult:
     plan: MissionPlan | None
     origin: tuple[float, float, float] | None
     stopped_after: str
+    #: The whole DDTO plan (every branch; :class:`planner.ddto.DDTOPlan`, picklable) when one was
+    #: planned: the daemon keeps it to switch branches when a zone is rejected in flight.
+    ddto: Any = None
 
 
 @dataclass
@@ -62,6 +65,7 @@ class _Run:
     report: dict[str, Any] = field(default_factory=dict)
     stopped: str = "load"  # last stage that completed
     current: str = "load"  # stage running now (or that failed)
+    ddto: Any = None  # the DDTO plan, once planned
 
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
@@ -225,7 +229,7 @@ def run_survey(
         run.report["stopped_after"] = run.stopped
         atomic.write_json(out / "report.json", run.report)
         _write_outputs(run, plan)
-    return SurveyResult(out, run.report, plan, b.meta.origin, run.stopped)
+    return SurveyResult(out, run.report, plan, b.meta.origin, run.stopped, ddto=run.ddto)
 
 
 def _run_stages(
@@ -320,5 +324,6 @@ def _plan_trajectory(run: _Run, tmap: TraversabilityMap, selection: Any) -> Miss
     odom = run.bundle.odometry
     result = plan_landing(odom.position_enu_m[-1], odom.velocity_enu_m_s[-1], selection, tmap, run.config)
     run.report["trajectory"] = result.report
+    run.ddto = result.ddto
     run.report["selected_zone"] = result.plan.zone.rank if result.plan.zone else None
     return result.plan

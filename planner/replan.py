@@ -3,6 +3,11 @@
 Reuses the :class:`~planner.ddto.DDTOPlanner`'s built problems (warm-started).  When no plan exists
 the replanner keeps the remainder of the last feasible branch to the best zone still offered
 (``"kept_last"``), or else brakes to a hover at the current position (``"hold"``).
+
+In-flight re-decision (a zone rejected while the vehicle flies a DDTO plan): while the vehicle is
+still on the part of its branch that the next zone's branch shares, the precomputed branch is the
+answer (:func:`branch_from_here`: no solve, and the plan's deferral is what it was built for);
+past the branch point only a fresh solve from the current state (:meth:`Replanner.replan`) can say.
 """
 
 from __future__ import annotations
@@ -18,7 +23,8 @@ from perception.types import Trajectory, Zone
 from planner.ddto import DDTOPlan, DDTOPlanner
 from planner.dynamics import GRAVITY_M_S2, propagate
 
-__all__ = ["ReplanResult", "Replanner", "hold_trajectory"]
+__all__ = ["ReplanResult", "Replanner", "hold_trajectory", "BranchSwitch", "MAX_OFF_TRACK_M", "shared_knots",
+           "remaining_zones", "branch_from_here"]
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +51,70 @@ def hold_trajectory(pos_m: np.ndarray, vel_m_s: np.ndarray, planner: DDTOPlanner
     u[:n] = -v / (n * dt)
     x = propagate(np.r_[pos_m, v], u, dt)
     return Trajectory(t=np.arange(N + 1) * dt, pos=x[:, :3], vel=x[:, 3:], acc=np.vstack([u, np.zeros((1, 3))]))
+
+
+#: How far (m) the vehicle may be from its planned path and still count as flying it: the waypoint
+#: decimation tolerance plus the autopilot's tracking error.  Farther off, the branch is re-solved.
+MAX_OFF_TRACK_M = 3.0
+#: Two branches' knots closer than this (m) are the same knot (the solver's shared controls).
+_SAME_KNOT_M = 0.05
+
+
+@dataclass(frozen=True)
+class BranchSwitch:
+    """The rest of a precomputed branch, from where the vehicle is on the shared part of its path.
+
+    ``trajectory`` starts at knot ``knot`` of branch ``index`` (world ENU, ``t`` re-timed from 0 at
+    that knot); ``off_track_m`` is the vehicle's distance to the flown branch's shared part.
+    """
+
+    index: int
+    zone: Zone
+    trajectory: Trajectory
+    knot: int
+    off_track_m: float
+
+
+def shared_knots(plan: DDTOPlan, a: int, b: int) -> int:
+    """Intervals (from knot 0) over which branches ``a`` and ``b`` of ``plan`` coincide."""
+    pa, pb = plan.branches[a].pos, plan.branches[b].pos
+    differ = np.flatnonzero(np.linalg.norm(pa - pb, axis=1) > _SAME_KNOT_M)
+    return len(pa) - 1 if differ.size == 0 else max(0, int(differ[0]) - 1)
+
+
+def remaining_zones(plan: DDTOPlan, rejected: frozenset[int] | set[int]) -> list[tuple[int, Zone]]:
+    """(branch index, zone) of the plan's zones not rejected, best rank first."""
+    return sorted(((i, z) for i, z in enumerate(plan.zones) if z.rank not in rejected), key=lambda iz: iz[1].rank)
+
+
+def branch_from_here(plan: DDTOPlan, flown: int, target: int, pos_enu_m: np.ndarray,
+                     max_off_track_m: float = MAX_OFF_TRACK_M) -> BranchSwitch | None:
+    """Branch ``target`` from the vehicle's place on branch ``flown``, or None when it is past their branch point.
+
+    ``pos_enu_m`` (3,) the vehicle's position (world ENU m).  The vehicle is placed on the flown
+    branch's knot polyline; None when it is farther than ``max_off_track_m`` from it or at (or
+    beyond) the end of the knots both branches share — then only a fresh solve can reach
+    ``target``'s zone.
+    """
+    n = shared_knots(plan, flown, target)
+    if n < 1:
+        return None
+    pos = np.asarray(pos_enu_m, dtype=np.float64).reshape(3)
+    d, s = _to_segments(plan.branches[flown].pos, pos)  # placed on the whole flown path, then judged
+    k = int(np.argmin(d))
+    if d[k] > max_off_track_m or k >= n or (k == n - 1 and s[k] >= 1.0 - 1e-9):
+        return None
+    br = plan.branches[target]
+    rest = Trajectory(t=br.t[k:] - br.t[k], pos=br.pos[k:], vel=br.vel[k:], acc=br.acc[k:])
+    return BranchSwitch(target, plan.zones[target], rest, k, float(d[k]))
+
+
+def _to_segments(poly: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (M-1,) of ``p`` (3,) to each segment of ``poly`` (M, 3) and the segment parameter s in [0, 1]."""
+    a, ab = poly[:-1], np.diff(poly, axis=0)
+    L2 = np.einsum("ij,ij->i", ab, ab)
+    s = np.where(L2 > 0, np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0), 1.0)
+    return np.linalg.norm(a + s[:, None] * ab - p, axis=1), s
 
 
 def _same_zone(a: Zone, b: Zone, tol_m: float = 0.5) -> bool:

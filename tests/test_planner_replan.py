@@ -59,3 +59,45 @@ def test_failed_replan_without_history_holds_position():
     np.testing.assert_allclose(tr.pos[1:], tr.pos[:-1] + tr.vel[:-1] * dt + 0.5 * tr.acc[:-1] * dt**2, atol=1e-9)
     T = tr.acc[:-1] + np.array([0.0, 0.0, 9.80665])
     assert np.all(np.hypot(T[:, 0], T[:, 1]) <= np.tan(np.radians(CFG.max_tilt_deg)) * T[:, 2])
+
+
+# ------------------------------------------------------------------ in-flight re-decision (branch switch)
+
+def _three_zone_plan():
+    planner = DDTOPlanner(CFG, k_max=3)
+    zones = [_zone(0, [40.0, 5.0, 0.0]), _zone(1, [42.0, 9.0, 0.0]), _zone(2, [38.0, -6.0, 0.0])]
+    return Replanner(planner, 0.0).replan(START, np.zeros(3), zones).plan
+
+
+def test_branch_from_the_trunk_is_the_precomputed_branch_and_pickles():
+    import pickle
+
+    from planner.replan import branch_from_here, remaining_zones, shared_knots
+
+    plan = pickle.loads(pickle.dumps(_three_zone_plan()))  # as it comes back from the worker process
+    tau = plan.trunk_knots
+    assert tau >= 2, plan.deferral_knots
+    assert shared_knots(plan, 0, 1) >= tau and shared_knots(plan, 0, 2) >= tau
+    assert [i for i, _ in remaining_zones(plan, {0})] == [1, 2]
+    k = tau // 2
+    # the vehicle between knots k and k+1 of the trunk, a little off the path
+    here = 0.5 * (plan.branches[0].pos[k] + plan.branches[0].pos[k + 1]) + np.array([0.4, -0.3, 0.2])
+    sw = branch_from_here(plan, 0, 1, here)
+    assert sw is not None and sw.index == 1 and sw.zone.rank == 1 and sw.knot == k
+    assert 0.0 < sw.off_track_m < 1.0
+    np.testing.assert_allclose(sw.trajectory.pos, plan.branches[1].pos[k:])
+    assert sw.trajectory.t[0] == 0.0
+    np.testing.assert_allclose(sw.trajectory.pos[-1, :2], [42.0, 9.0], atol=0.5)  # ends over zone 1
+
+
+def test_no_precomputed_branch_past_the_branch_point_or_off_track():
+    from planner.replan import branch_from_here, shared_knots
+
+    plan = _three_zone_plan()
+    n = shared_knots(plan, 0, 1)
+    past = plan.branches[0].pos[min(n + 2, len(plan.branches[0].pos) - 1)]
+    assert branch_from_here(plan, 0, 1, past) is None                 # flown beyond where branch 1 leaves
+    k = max(1, plan.trunk_knots // 2)
+    off = plan.branches[0].pos[k] + np.array([0.0, 10.0, 0.0])
+    assert branch_from_here(plan, 0, 1, off) is None                  # nowhere near the planned path
+    assert branch_from_here(plan, 0, 1, plan.branches[0].pos[0]) is not None  # not yet started: fine
