@@ -6,6 +6,11 @@ IN_PROGRESS ACKs and STATUSTEXT narration until the final ACK.  Narration is rea
 MAVLink 2 ``id`` and ``chunk_seq`` (:class:`StatusTextAssembler`); after the final ACK the chunks
 still in flight get ``reason_grace_s`` to arrive, so that the daemon's last word — the reason a
 survey failed — is the result's ``reason``.
+
+:func:`reject_zone` (``dropzone trigger --reject [RANK]``) sends ``MAV_CMD_USER_2`` with param1 = 1
+(reject a zone; param2 = its rank, 0 = the one being approached) and follows it the same way: the
+daemon answers IN_PROGRESS, then ACCEPTED with the new zone's rank in ``result_param2`` once the new
+mission is verified, or FAILED/DENIED with a STATUSTEXT reason.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from mission.mavlink_env import mavlink2 as mavlink
 from mission.statustext import StatusTextAssembler
 from perception.errors import LinkError
 
-__all__ = ["TriggerResult", "find_companion", "trigger_survey", "RESULT_NAMES"]
+__all__ = ["TriggerResult", "RejectResult", "find_companion", "trigger_survey", "reject_zone", "RESULT_NAMES"]
 
 log = logging.getLogger("dropzone.ground")
 
@@ -52,6 +57,24 @@ class TriggerResult:
     @property
     def ok(self) -> bool:
         return self.first == mavlink.MAV_RESULT_ACCEPTED and self.final in (None, mavlink.MAV_RESULT_ACCEPTED)
+
+
+@dataclass(frozen=True)
+class RejectResult:
+    """``first``/``final`` MAV_RESULTs of a reject; ``zone_rank`` the zone flown to now (final ACK's
+    ``result_param2``); ``reason`` the daemon's last narration (why it refused or failed)."""
+
+    target: tuple[int, int]
+    first: int
+    final: int | None
+    zone_rank: int
+    statustext: tuple[str, ...] = ()
+    elapsed_s: float = 0.0
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.final == mavlink.MAV_RESULT_ACCEPTED
 
 
 async def find_companion(link: MavlinkLink, component_id: int = 191, timeout_s: float = 10.0) -> tuple[int, int]:
@@ -164,3 +187,79 @@ async def trigger_survey(
     reason = errors[-1] if errors else (texts[-1] if texts else "")
     return TriggerResult(tgt, first, final, survey_id, tuple(progress), tuple(texts), time.monotonic() - t0,
                          tuple(lines), reason)
+
+
+async def reject_zone(
+    link: MavlinkLink,
+    rank: int = 0,
+    *,
+    target: tuple[int, int] | None = None,
+    ack_timeout_s: float = 1.0,
+    retries: int = 5,
+    timeout_s: float = 300.0,
+    on_line: Callable[[str], None] | None = None,
+    reason_grace_s: float = 0.5,
+) -> RejectResult:
+    """Reject zone ``rank`` (0 = the one being approached) and wait for the new mission's verdict."""
+    if not (isinstance(rank, int) and rank >= 0):
+        raise ValueError(f"zone rank must be a non-negative integer, got {rank!r}")
+    t0 = time.monotonic()
+    tgt = target or await find_companion(link)
+    cmd = mavlink.MAV_CMD_USER_2
+    assembler = StatusTextAssembler()
+    texts: list[str] = []
+
+    def say(line: str) -> None:
+        if on_line is not None:
+            on_line(line)
+
+    def from_companion(m) -> bool:
+        return (m.get_srcSystem(), m.get_srcComponent()) == tgt and (
+            m.get_type() == "STATUSTEXT" or m.command == cmd)
+
+    def narrated(m) -> bool:
+        if m.get_type() != "STATUSTEXT":
+            return False
+        for st in assembler.feed(m, time.monotonic()):
+            texts.append(st.text)
+            say(f"status: {st.text}")
+        return True
+
+    first: int | None = None
+    final: int | None = None
+    zone_rank = 0
+    with link.subscribe({"COMMAND_ACK", "STATUSTEXT"}, from_companion) as sub:
+        for attempt in range(retries + 1):
+            link.send(link.mav.command_long_encode(tgt[0], tgt[1], cmd, attempt, 1.0, float(rank), 0, 0, 0, 0, 0))
+            deadline = time.monotonic() + ack_timeout_s
+            while first is None and (left := deadline - time.monotonic()) > 0:
+                m = await sub.get(left)
+                if m is None or narrated(m):
+                    continue
+                first, zone_rank = int(m.result), int(m.result_param2)
+            if first is not None:
+                break
+        if first is None:
+            raise LinkError(f"reject command to {tgt[0]}/{tgt[1]}: no COMMAND_ACK after {retries + 1} tries")
+        say(f"ack: {RESULT_NAMES.get(first, first)}")
+        if first != mavlink.MAV_RESULT_IN_PROGRESS:
+            final = first
+        end = t0 + timeout_s
+        while final is None and (left := end - time.monotonic()) > 0:
+            m = await sub.get(left)
+            if m is None or narrated(m):
+                continue
+            if m.result in _FINAL:
+                final, zone_rank = int(m.result), int(m.result_param2)
+        if final is None:
+            raise LinkError(f"reject: no final result within {timeout_s:g} s")
+        say(f"result: {RESULT_NAMES.get(final, final)} (zone {zone_rank})")
+        grace_end = time.monotonic() + reason_grace_s
+        while (left := grace_end - time.monotonic()) > 0:
+            m = await sub.get(left)
+            if m is not None:
+                narrated(m)
+        for st in assembler.expire(time.monotonic(), all_pending=True):
+            texts.append(st.text)
+    return RejectResult(tgt, first, final, zone_rank, tuple(texts), time.monotonic() - t0,
+                        texts[-1] if texts else "")

@@ -14,7 +14,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +39,7 @@ from planner.zone_metrics import footprint_safe_in_truth, zone_metrics_from_repo
 from sitl_tests.conftest import gcs, wait_until
 from sitl_tests.netutil import free_udp_port
 
-__all__ = ["LoopResult", "make_scene", "survey_area", "loop_config", "fly_closed_loop", "trigger_and_follow", "check_outcome"]
+__all__ = ["LoopResult", "InFlight", "make_scene", "survey_area", "loop_config", "fly_closed_loop", "trigger_and_follow", "check_outcome"]
 
 FRAME_SIZE = (240, 180)
 
@@ -65,6 +65,11 @@ class LoopResult:
     @property
     def out(self) -> Path:
         return Path(self.summary["out"])
+
+
+#: ``in_flight(sim, daemon, gcs_link, result)``: what a test does once the mission is uploaded and
+#: started (the ground-station link still open); the loop then waits for the last mission uploaded.
+InFlight = Callable[[Any, SurveyDaemon, MavlinkLink, LoopResult], Awaitable[None]]
 
 
 def make_scene(root: Path, kind: str, seed: int = 0) -> Path:
@@ -127,8 +132,12 @@ async def trigger_and_follow(gcs_link: MavlinkLink, daemon: SurveyDaemon, survey
 async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed: int = 0, speedup: float = 4.0,
                           strict_readback: bool = False,
                           survey_s: float = 8.0, max_frames: int = 0, flight_timeout_s: float = 40.0,
-                          log: Callable[[str], None] = print) -> LoopResult:
-    """One closed loop on the sim (see the module docstring); returns when the mission is flown or timed out."""
+                          in_flight: InFlight | None = None, log: Callable[[str], None] = print) -> LoopResult:
+    """One closed loop on the sim (see the module docstring); returns when the mission is flown or timed out.
+
+    ``in_flight`` runs once the mission is uploaded (see :data:`InFlight`); the mission then counts
+    as flown when the last item of the mission on the vehicle is reached after it returned.
+    """
     t0 = time.monotonic()
     scene = make_scene(tmp_path, kind, seed)
     res = LoopResult(scene)
@@ -158,19 +167,24 @@ async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed:
                     t1 = time.monotonic()
                     async with gcs(gcs_port) as g:
                         await trigger_and_follow(g, daemon, survey_s, max_frames, 90.0, res)
-                    res.times["trigger_to_upload"] = time.monotonic() - t1
-                    status = daemon.machine.status
-                    res.summary = status.result if isinstance(status.result, dict) else {}
-                    res.upload = daemon.last_upload
-                    log(f"{kind}: daemon {status.state.name}: {status.message} {status.error or ''}")
-                    t2 = time.monotonic()
+                        res.times["trigger_to_upload"] = time.monotonic() - t1
+                        status = daemon.machine.status
+                        res.summary = status.result if isinstance(status.result, dict) else {}
+                        res.upload = daemon.last_upload
+                        log(f"{kind}: daemon {status.state.name}: {status.message} {status.error or ''}")
+                        t2 = time.monotonic()
+                        reached_before = 0
+                        if in_flight is not None and res.upload is not None and res.upload.ok:
+                            await in_flight(sim, daemon, g, res)
+                            res.upload = daemon.last_upload
+                            reached_before = len(sim.state().reached)
 
-                    def flown() -> bool:
-                        st = sim.state()
-                        return st.mission_count > 1 and (st.mission_count - 1) in st.reached
+                        def flown() -> bool:
+                            st = sim.state()
+                            return st.mission_count > 1 and (st.mission_count - 1) in st.reached[reached_before:]
 
-                    if res.upload is not None and res.upload.ok:
-                        await wait_until(flown, flight_timeout_s, 0.1)
+                        if res.upload is not None and res.upload.ok:
+                            await wait_until(flown, flight_timeout_s, 0.1)
                     res.times["flight"] = time.monotonic() - t2
                     st = sim.state()
                     res.final_enu_m = np.array([st.pos_ned_m[1], st.pos_ned_m[0], -st.pos_ned_m[2]])
