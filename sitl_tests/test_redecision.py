@@ -1,0 +1,197 @@
+"""In-flight re-decision on the simulated vehicle: reject zone #1 mid-trunk, end hovering over zone #2.
+
+The closed loop of :mod:`sitl_tests.closed_loop` (sim + daemon + oracle perception, in-process)
+uploads and starts the DDTO mission to the best zone.  While the vehicle is still on the trunk the
+ground station rejects the zone being approached (``MAV_CMD_USER_2`` param1 = 1, param2 = 0, as
+``dropzone trigger --reject`` sends it); the daemon switches to the precomputed branch to the next
+zone from the vehicle's latest odometry, uploads and verifies it and restarts AUTO; the vehicle ends
+hovering over zone #2, whose ground is safe in the scene's truth.  Printed: the time from the
+rejection to the verified new mission (daemon side) and to the final ACK (ground-station side).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from mission.ground import reject_zone
+from mission.mavlink_env import mavlink2 as mavlink
+from perception.groundtruth import read_terrain
+from planner.replan import branch_from_here, remaining_zones
+from planner.zone_metrics import footprint_safe_in_truth
+from sitl_tests.closed_loop import fly_closed_loop
+from sitl_tests.conftest import wait_until
+
+pytestmark = [pytest.mark.sitl, pytest.mark.timeout(240)]
+
+HOVER_HEIGHT_M = 5.0  # PlannerConfig.hover_height_m default
+
+
+async def test_rejecting_zone_1_mid_trunk_flies_to_zone_2(tmp_path):
+    seen: dict = {}
+
+    async def reject_mid_trunk(sim, daemon, g, res):
+        kept = daemon.kept
+        assert kept is not None, "the daemon kept no plan after the upload"
+        left = remaining_zones(kept.ddto, {kept.zone.rank})
+        assert left, f"a single-zone plan ({[z.rank for z in kept.ddto.zones]}): nothing to switch to"
+        nxt = left[0][0]
+        seen.update(first=kept.zone.rank, second=kept.ddto.zones[nxt].rank, trunk=kept.ddto.trunk_knots)
+
+        def mid_trunk() -> bool:  # moved off the trunk's first knot, still before the branch point
+            s = daemon.odometry.latest
+            sw = None if s is None else branch_from_here(kept.ddto, kept.flown, nxt, s.pos_enu_m)
+            return sw is not None and sw.knot >= 1
+        assert await wait_until(mid_trunk, 30.0, 0.05), "the vehicle never flew the trunk"
+        t0 = time.monotonic()
+        r = await reject_zone(g, 0, timeout_s=120.0)
+        seen.update(gcs_s=time.monotonic() - t0, result=r, event=daemon.last_redecision)
+
+    res = await fly_closed_loop(tmp_path, "culvert", speedup=2.0, in_flight=reject_mid_trunk, flight_timeout_s=90.0)
+    r, ev = seen["result"], seen["event"]
+    assert r.first == mavlink.MAV_RESULT_IN_PROGRESS and r.ok, r
+    assert r.zone_rank == seen["second"], (r, seen)
+    assert ev.kind == "switched" and ev.source == "branch", ev  # mid-trunk: the precomputed branch
+    assert ev.rejected_rank == seen["first"] and ev.zone_rank == seen["second"]
+    assert any("rejected" in t for t in r.statustext), r.statustext  # narrated to the ground station
+    assert res.upload is not None and res.upload.ok and res.upload.verified, res.upload
+    assert res.summary.get("flown") is True, res.summary
+    # the vehicle hovers over zone #2, on ground that is safe in the truth
+    report = json.loads((res.out / "report.json").read_text())
+    zone = next(z for z in report["zones"] if z["rank"] == seen["second"])
+    pos, zxyz = res.final_enu_m, np.asarray(zone["xyz"], dtype=np.float64)
+    horiz = float(np.hypot(pos[0] - zxyz[0], pos[1] - zxyz[1]))
+    assert horiz <= 1.0, (pos, zxyz, horiz)
+    height = float(pos[2] - zxyz[2])
+    assert abs(height - HOVER_HEIGHT_M) <= 1.0 or height < 0.3, (pos, zxyz, height)
+    first = next(z for z in report["zones"] if z["rank"] == seen["first"])
+    assert np.hypot(*(pos[:2] - np.asarray(first["xyz"][:2]))) > 1.0  # not where zone #1 was
+    truth = read_terrain(res.scene / "groundtruth" / "terrain.npz")
+    radius = float(report.get("zone_settings", {}).get("footprint_radius_m", 1.0))
+    assert footprint_safe_in_truth(truth, pos[:2], radius), (pos, radius)
+    print(f"\nrejected zone {seen['first']} mid-trunk (trunk {seen['trunk']} knots) -> zone {seen['second']}: "
+          f"rejection -> verified new mission {ev.elapsed_s:.2f} s (daemon), -> final ACK {seen['gcs_s']:.2f} s "
+          f"(ground station); hover error {horiz:.2f} m, height {height:.1f} m")
+
+
+# ------------------------------------------------------------------ the daemon's reject path, on the autopilot peer
+# (sitl_tests.autopilot_peer: flies north-east at 2 m/s, stores missions as ArduPilot does)
+
+
+def _flat_map(center_xy, half_m: float = 60.0, res: float = 1.0):
+    """A flat, known, traversable map about ``center_xy`` (the fresh solve's terrain)."""
+    from perception.traversability import clearance_m
+    from perception.types import TraversabilityMap
+
+    n = int(2 * half_m / res)
+    z, one = np.zeros((n, n)), np.ones((n, n))
+    known = np.ones((n, n), dtype=bool)
+    return TraversabilityMap(x0=center_xy[0] - half_m, y0=center_xy[1] - half_m, res=res, height=z, slope=z.copy(),
+                             roughness=z.copy(), clearance=clearance_m(~known, res), T_geo=one, T_sem=one.copy(),
+                             conf=one.copy(), T=one.copy(), class_id=np.full((n, n), 2, np.uint8),
+                             count=known.astype(np.int64), known=known)
+
+
+def _keep_plan(daemon, tmp_path, start_offset_m=(0.0, 0.0)):
+    """Plan a 3-zone DDTO from just ahead of the vehicle (or ``start_offset_m`` off it) and keep it as a
+    survey would have; OUT/maps.npz is a flat map for a fresh solve."""
+    from mission.daemon import KeptPlan
+    from perception.maps_io import save_maps_npz
+    from perception.types import Zone
+    from planner.ddto import DDTOPlanner
+
+    s = daemon.odometry.latest
+    start = s.pos_enu_m + 1.5 * s.vel_enu_m_s + np.array([*start_offset_m, 0.0])  # where it will be shortly
+    zones = [Zone(rank=r, xyz=np.array([start[0] + dx, start[1] + dy, 0.0]), T=0.9, J=0.9, reachable=True)
+             for r, (dx, dy) in ((1, (14.0, 22.0)), (2, (24.0, 12.0)), (3, (2.0, 26.0)))]
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    save_maps_npz(_flat_map(start[:2]), out / "maps.npz")
+    plan = DDTOPlanner(daemon.config.planner, k_max=3).plan(start, s.vel_enu_m_s, zones, 0.0)
+    daemon.kept = KeptPlan(7, plan, 0, out, daemon.link.origin, start=True)
+    return plan
+
+
+def _mission_end_enu(peer, origin):
+    """ENU position (m) of the last positional item the peer stores (the hover point)."""
+    from perception.geometry import geodetic_to_enu
+
+    nav = [it for it in peer.mission[1:] if it.x != 0 or it.y != 0]
+    it = nav[-1]
+    return np.asarray(geodetic_to_enu(it.x * 1e-7, it.y * 1e-7, origin[2] + it.z, origin), dtype=np.float64)
+
+
+async def _reject(rig, rank=0):
+    from sitl_tests.conftest import gcs
+
+    async with gcs(rig.gcs_port) as g:
+        return await reject_zone(g, rank, timeout_s=120.0)
+
+
+async def test_reject_without_a_kept_plan_is_denied_with_the_reason(rig_factory):
+    from sitl_tests import fake_pipeline
+
+    async with rig_factory(fake_pipeline.fails) as rig:
+        r = await _reject(rig)
+        assert r.final == mavlink.MAV_RESULT_DENIED and not r.ok, r
+        assert "no plan kept" in r.reason, r.statustext
+        assert rig.peer.mission_uploads == 0
+
+
+async def test_reject_switches_to_the_precomputed_branch_then_strikes_and_runs_out(rig_factory, tmp_path):
+    from sitl_tests import fake_pipeline
+
+    async with rig_factory(fake_pipeline.fails) as rig:
+        d = rig.daemon
+        plan = _keep_plan(d, tmp_path)
+        assert plan.trunk_knots >= 1, plan.deferral_knots
+        r = await _reject(rig)          # zone 1 is being approached: switch to the branch to zone 2
+        assert r.first == mavlink.MAV_RESULT_IN_PROGRESS and r.ok and r.zone_rank == 2, r
+        ev = d.last_redecision
+        assert ev.kind == "switched" and ev.source == "branch" and ev.rejected_rank == 1, ev
+        assert d.kept.flown == 1 and d.kept.rejected == {1}
+        assert d.last_upload.ok and d.last_upload.verified and rig.peer.mission_uploads == 1
+        assert rig.peer.started  # the survey asked for AUTO: started again
+        end = _mission_end_enu(rig.peer, d.link.origin)
+        np.testing.assert_allclose(end[:2], plan.zones[1].xyz[:2], atol=0.6)
+        assert abs(end[2] - (plan.zones[1].xyz[2] + d.config.planner.hover_height_m)) < 0.6
+        r = await _reject(rig, 3)       # not the zone approached: struck, the mission stays
+        assert r.first == mavlink.MAV_RESULT_ACCEPTED and r.zone_rank == 2, r
+        assert d.kept.rejected == {1, 3} and rig.peer.mission_uploads == 1
+        r = await _reject(rig, 1)       # already rejected
+        assert r.final == mavlink.MAV_RESULT_DENIED and "already rejected" in r.reason, r
+        r = await _reject(rig)          # zone 2 was the last one left
+        assert r.final == mavlink.MAV_RESULT_DENIED and "no branch left" in r.reason, r
+        assert rig.peer.mission_uploads == 1
+
+
+async def test_reject_off_the_planned_path_solves_afresh_from_the_vehicle(rig_factory, tmp_path):
+    from sitl_tests import fake_pipeline
+
+    async with rig_factory(fake_pipeline.fails) as rig:
+        d = rig.daemon
+        plan = _keep_plan(d, tmp_path, start_offset_m=(-8.0, 6.0))  # the vehicle is 10 m off the trunk
+        r = await _reject(rig)
+        assert r.ok and r.zone_rank == 2, r
+        ev = d.last_redecision
+        assert ev.kind == "switched" and ev.source == "solve", ev
+        # the new plan starts where the vehicle was and keeps the zones left as its branches
+        assert [z.rank for z in d.kept.ddto.zones] == [2, 3] and d.kept.flown == 0
+        end = _mission_end_enu(rig.peer, d.link.origin)
+        np.testing.assert_allclose(end[:2], plan.zones[1].xyz[:2], atol=0.6)
+        print(f"\nfresh solve: rejection -> verified new mission {ev.elapsed_s:.2f} s")
+
+
+async def test_cancel_param_other_than_0_or_1_is_denied(rig_factory):
+    from sitl_tests import fake_pipeline
+    from sitl_tests.conftest import gcs
+
+    async with rig_factory(fake_pipeline.fails) as rig, gcs(rig.gcs_port) as g:
+        with g.subscribe({"COMMAND_ACK"}, lambda m: m.command == mavlink.MAV_CMD_USER_2) as sub:
+            for p1, want in ((5.0, mavlink.MAV_RESULT_DENIED), (0.0, mavlink.MAV_RESULT_FAILED)):  # 0: cancel, none runs
+                g.send(g.mav.command_long_encode(1, 191, mavlink.MAV_CMD_USER_2, 0, p1, 0, 0, 0, 0, 0, 0))
+                ack = await sub.get(5.0)
+                assert ack is not None and ack.result == want, (p1, ack)
