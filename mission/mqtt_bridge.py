@@ -1,11 +1,14 @@
 """The MQTT front end of the daemon: commands in, status / result / zones out (aiomqtt 2.x).
 
 :func:`run_bridge` is what ``dropzone run --mqtt URL`` runs inside the daemon's TaskGroup.  The
-bridge subscribes to exactly ``dropzone/<vehicle>/cmd/survey`` and ``.../cmd/cancel`` (commands
-for another vehicle never reach it), validates each payload (:mod:`mission.mqtt_protocol`) and
-calls the same :class:`~mission.daemon.SurveyDaemon` API as the MAVLink path (``submit``,
-``cancel``), so both paths share one state machine: a survey started over MAVLink shows on MQTT
-``status`` and one started over MQTT is narrated to the ground station by STATUSTEXT.
+bridge subscribes to exactly ``dropzone/<vehicle>/cmd/survey``, ``.../cmd/cancel`` and
+``.../cmd/reject`` (commands for another vehicle never reach it), validates each payload
+(:mod:`mission.mqtt_protocol`) and calls the same :class:`~mission.daemon.SurveyDaemon` API as the
+MAVLink path (``submit``, ``cancel``, ``reject``), so both paths share one state machine: a survey
+started over MAVLink shows on MQTT ``status`` and one started over MQTT is narrated to the ground
+station by STATUSTEXT.  A reject is answered twice on ``cmd/reply``: at once (accepted or the
+refusal), then with ``done: true`` once the new mission is verified or the re-decision failed; every
+step of it (whoever rejected) is published on ``status`` with a ``redecision`` object.
 
 Connection: one ``aiomqtt.Client`` per session owned by ``async with``, clean session (commands
 sent while the daemon was away are *not* replayed), Last-Will = retained ``status``
@@ -31,7 +34,7 @@ import ssl
 import threading
 import time
 from collections import OrderedDict, deque
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -48,7 +51,9 @@ from mission.mqtt_protocol import (
     offline_payload,
     parse_broker_url,
     parse_cancel_command,
+    parse_reject_command,
     parse_survey_command,
+    redecision_payload,
     reply_payload,
     result_payload,
     status_payload,
@@ -154,6 +159,7 @@ class MqttBridge:
         """Serve until cancelled: connect, serve the session, back off and reconnect on loss."""
         self._loop, self._loop_thread = asyncio.get_running_loop(), threading.get_ident()
         remove = self.daemon.machine.add_listener(self)
+        remove_redecision = self.daemon.add_redecision_listener(self.on_redecision)
         attempt = 0
         try:
             while True:
@@ -187,6 +193,7 @@ class MqttBridge:
                 await asyncio.sleep(delay)
         finally:
             remove()
+            remove_redecision()
 
     async def _say_offline(self, client: aiomqtt.Client) -> None:
         """Clean shutdown: the broker sends no Last-Will on DISCONNECT, so say OFFLINE ourselves."""
@@ -238,7 +245,7 @@ class MqttBridge:
             self.counters["ignored"] += 1
             log.debug("MQTT message on %s ignored (not a command topic of %s)", topic, t.vehicle)
             return
-        command = "survey" if topic == t.cmd_survey else "cancel"
+        command = {t.cmd_survey: "survey", t.cmd_cancel: "cancel", t.cmd_reject: "reject"}[topic]
         if retained:
             self._refuse(command, "retained commands are ignored; publish commands with retain=false")
             return
@@ -246,6 +253,8 @@ class MqttBridge:
         try:
             if command == "survey":
                 self._on_survey(parse_survey_command(payload, max_bytes))
+            elif command == "reject":
+                self._on_reject(parse_reject_command(payload, max_bytes))
             else:
                 cmd = parse_cancel_command(payload, max_bytes)
                 ok = self.daemon.cancel(cmd.reason or "cancelled over MQTT")
@@ -280,6 +289,28 @@ class MqttBridge:
                 self._recent.popitem(last=False)
         log.info("MQTT survey %d accepted (%s)", res.survey_id, request.requester)
         self._reply("survey", True, survey_id=res.survey_id, request_id=rid)
+
+    def _on_reject(self, cmd: Any) -> None:
+        rid = cmd.request_id
+
+        def done(ev: Any) -> None:
+            self._reply("reject", ev.ok, request_id=rid, done=True, zone_rank=ev.zone_rank,
+                        rejected_rank=ev.rejected_rank, error=None if ev.ok else ev.text)
+
+        verdict = self.daemon.reject(cmd.rank, cmd.reason, by=f"mqtt:{rid or '-'}", on_done=done)
+        self.counters["accepted" if verdict.accepted else "refused"] += 1
+        if not verdict.accepted:
+            self._reply("reject", False, request_id=rid, error=verdict.reason, rejected_rank=verdict.rank or None)
+        elif not verdict.done:
+            self._reply("reject", True, request_id=rid, done=False, rejected_rank=verdict.rank)
+
+    def on_redecision(self, ev: Any) -> None:
+        """A re-decision step (any front end's, or onboard) → the retained ``status``."""
+        if self._loop is not None and threading.get_ident() != self._loop_thread:
+            self._loop.call_soon_threadsafe(self.on_redecision, ev)
+            return
+        body = redecision_payload(self.daemon.machine.status, asdict(ev), self.topics.vehicle)
+        self._put(Publication(self.topics.status, encode(body), 1, True, "transition"))
 
     def _refuse(self, command: str, error: str, request_id: str | None = None) -> None:
         self._reply(command, False, error=error, request_id=request_id)

@@ -8,9 +8,12 @@ topic              direction  QoS/R   payload (JSON, UTF-8)
 ``cmd/survey``     in         1       :class:`SurveyCommand` ``{duration_s, max_frames, upload, auto_start,
                                       request_id}``
 ``cmd/cancel``     in         1       empty, or :class:`CancelCommand` ``{request_id, reason}``
+``cmd/reject``     in         1       empty, or :class:`RejectCommand` ``{rank, request_id, reason}``: reject a
+                                      zone of the mission being flown (rank 0 = the one approached)
 ``cmd/reply``      out        1       ``{vehicle, command, accepted, survey_id, error, request_id, ...}``
 ``status``         out        1, R    :func:`status_payload` — also the Last-Will ``{"state": "OFFLINE",
-                                      "online": false}``
+                                      "online": false}``; a re-decision step adds ``redecision``
+                                      (:func:`redecision_payload`)
 ``result``         out        1, R    :func:`result_payload` — the report summary of the last survey
 ``zones``          out        1, R    GeoJSON FeatureCollection of the last survey's zones
 =================  =========  ======  ==================================================================
@@ -46,6 +49,9 @@ __all__ = [
     "CommandError",
     "SurveyCommand",
     "CancelCommand",
+    "RejectCommand",
+    "parse_reject_command",
+    "redecision_payload",
     "parse_survey_command",
     "parse_cancel_command",
     "survey_request",
@@ -75,6 +81,7 @@ class Topics:
     vehicle: str
     cmd_survey: str
     cmd_cancel: str
+    cmd_reject: str
     cmd_reply: str
     status: str
     result: str
@@ -85,13 +92,13 @@ class Topics:
         if not isinstance(vehicle, str) or not _VEHICLE_RE.match(vehicle):
             raise ConfigError(f"MQTT vehicle id must match {_VEHICLE_RE.pattern} (no topic wildcards), got {vehicle!r}")
         b = f"{TOPIC_ROOT}/{vehicle}"
-        return cls(vehicle, f"{b}/cmd/survey", f"{b}/cmd/cancel", f"{b}/cmd/reply", f"{b}/status",
+        return cls(vehicle, f"{b}/cmd/survey", f"{b}/cmd/cancel", f"{b}/cmd/reject", f"{b}/cmd/reply", f"{b}/status",
                    f"{b}/result", f"{b}/zones")
 
     @property
-    def commands(self) -> tuple[str, str]:
+    def commands(self) -> tuple[str, str, str]:
         """The topics the daemon subscribes to (exact names, no wildcard: other vehicles never reach it)."""
-        return (self.cmd_survey, self.cmd_cancel)
+        return (self.cmd_survey, self.cmd_cancel, self.cmd_reject)
 
 
 # ---------------------------------------------------------------------------------------------- broker URL
@@ -193,6 +200,15 @@ class CancelCommand(_Command):
     reason: str = Field("", max_length=120)
 
 
+class RejectCommand(_Command):
+    """``cmd/reject``: reject zone ``rank`` of the mission being flown (0 = the zone being approached;
+    the same as MAVLink ``MAV_CMD_USER_2`` param1 = 1, param2 = rank)."""
+
+    rank: int = Field(0, ge=0, le=1000)
+    request_id: str | None = Field(None, pattern=_REQUEST_ID_RE)
+    reason: str = Field("", max_length=120)
+
+
 def _no_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a JSON number")
 
@@ -257,6 +273,15 @@ def parse_cancel_command(payload: bytes | bytearray, max_bytes: int = 4096) -> C
         raise CommandError(f"invalid cancel command: {_validation_reason(exc)}") from None
 
 
+def parse_reject_command(payload: bytes | bytearray, max_bytes: int = 4096) -> RejectCommand:
+    """Validate a ``cmd/reject`` payload (empty is allowed: reject the zone being approached)."""
+    data = _load_json(payload, max_bytes, allow_empty=True)
+    try:
+        return RejectCommand.model_validate(data)
+    except ValidationError as exc:
+        raise CommandError(f"invalid reject command: {_validation_reason(exc)}") from None
+
+
 def survey_request(cmd: SurveyCommand) -> SurveyRequest:
     """The state machine's request for ``cmd`` (origin ``mqtt``, requester ``mqtt:<request_id>``)."""
     return SurveyRequest(cmd.duration_s, cmd.max_frames, upload=cmd.upload or cmd.auto_start,
@@ -299,6 +324,14 @@ def status_payload(status: SurveyStatus, vehicle: str) -> dict[str, Any]:
         "requester": req.requester if req is not None else None,
         "t_wall": round(status.t_wall, 3),
     }
+
+
+def redecision_payload(status: SurveyStatus, step: dict[str, Any], vehicle: str) -> dict[str, Any]:
+    """The retained ``status`` during an in-flight re-decision: the survey's status, its ``message``
+    the narrated step, and ``redecision`` {kind, text, rejected_rank, zone_rank, source, elapsed_s, by}."""
+    keys = ("kind", "text", "rejected_rank", "zone_rank", "source", "elapsed_s", "by")
+    red = {k: step.get(k) for k in keys}
+    return {**status_payload(status, vehicle), "message": str(step.get("text", "")), "redecision": red}
 
 
 def offline_payload(vehicle: str) -> dict[str, Any]:

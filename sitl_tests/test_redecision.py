@@ -195,3 +195,44 @@ async def test_cancel_param_other_than_0_or_1_is_denied(rig_factory):
                 g.send(g.mav.command_long_encode(1, 191, mavlink.MAV_CMD_USER_2, 0, p1, 0, 0, 0, 0, 0, 0))
                 ack = await sub.get(5.0)
                 assert ack is not None and ack.result == want, (p1, ack)
+
+
+# ------------------------------------------------------------------ MQTT cmd/reject against a real mosquitto
+
+
+def _mosquitto():
+    from sitl_tests.mosquitto import mosquitto_binary
+
+    return mosquitto_binary()
+
+
+@pytest.mark.mqtt
+@pytest.mark.skipif(_mosquitto() is None, reason="mosquitto broker not installed (apt-get install mosquitto)")
+async def test_mqtt_reject_replies_twice_and_narrates_on_status(tmp_path):
+    from sitl_tests import fake_pipeline
+    from sitl_tests.mosquitto import Mosquitto
+    from sitl_tests.mqtt_rig import BASE, mqtt_rig, watching
+
+    with Mosquitto(tmp_path / "broker") as broker:
+        url = f"mqtt://127.0.0.1:{broker.port}"
+        async with watching(broker.port) as w, mqtt_rig(tmp_path, url, fake_pipeline.fails) as rig:
+            await w.wait(f"{BASE}/status", lambda d: d["state"] == "IDLE" and d["online"])
+            t0 = await w.publish(f"{BASE}/cmd/reject", "")               # nothing flown yet: refused
+            no = (await w.wait(f"{BASE}/cmd/reply", lambda d: d["command"] == "reject", t0)).json
+            assert no["accepted"] is False and "no plan kept" in no["error"], no
+            plan = _keep_plan(rig.daemon, tmp_path)
+            t1 = await w.publish(f"{BASE}/cmd/reject", json.dumps({"rank": 1, "reason": "crowd", "request_id": "rj-1"}))
+            first = (await w.wait(f"{BASE}/cmd/reply", lambda d: d["request_id"] == "rj-1", t1)).json
+            assert first["accepted"] is True and first["done"] is False and first["rejected_rank"] == 1, first
+            done = (await w.wait(f"{BASE}/cmd/reply", lambda d: d["request_id"] == "rj-1" and d.get("done"), t1,
+                                 timeout_s=60)).json
+            assert done["accepted"] is True and done["zone_rank"] == 2 and done["error"] is None, done
+            steps = [s["redecision"] for s in w.statuses(t1) if "redecision" in s]
+            assert [s["kind"] for s in steps] == ["rejected", "switched"], steps
+            assert "crowd" in steps[0]["text"] and steps[1]["source"] == "branch" and steps[1]["by"] == "mqtt:rj-1"
+            assert rig.daemon.last_upload.ok and rig.peer.mission_uploads == 1
+            end = _mission_end_enu(rig.peer, rig.daemon.link.origin)
+            np.testing.assert_allclose(end[:2], plan.zones[1].xyz[:2], atol=0.6)
+            t2 = await w.publish(f"{BASE}/cmd/reject", b'{"rank": -3}')    # invalid payload: an error reply
+            bad = (await w.wait(f"{BASE}/cmd/reply", lambda d: d["command"] == "reject", t2)).json
+            assert bad["accepted"] is False and "rank" in bad["error"], bad

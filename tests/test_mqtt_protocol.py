@@ -20,7 +20,9 @@ from mission.mqtt_protocol import (
     offline_payload,
     parse_broker_url,
     parse_cancel_command,
+    parse_reject_command,
     parse_survey_command,
+    redecision_payload,
     result_payload,
     status_payload,
     survey_request,
@@ -66,7 +68,7 @@ def test_tls_files_need_mqtts():
 def test_topics_and_vehicle_ids():
     t = Topics.for_vehicle("uav-7")
     assert t.cmd_survey == "dropzone/uav-7/cmd/survey" and t.status == "dropzone/uav-7/status"
-    assert t.commands == ("dropzone/uav-7/cmd/survey", "dropzone/uav-7/cmd/cancel")
+    assert t.commands == ("dropzone/uav-7/cmd/survey", "dropzone/uav-7/cmd/cancel", "dropzone/uav-7/cmd/reject")
     for bad in ("+", "#", "a/b", "", "x" * 33, "uav 1"):
         with pytest.raises(ConfigError, match="vehicle id"):
             Topics.for_vehicle(bad)
@@ -120,6 +122,25 @@ def test_cancel_command():
         parse_cancel_command(json.dumps({"reason": "x" * 500}).encode())
 
 
+def test_reject_command():
+    assert parse_reject_command(b"").rank == 0                       # empty: the zone being approached
+    c = parse_reject_command(b'{"rank": 2, "reason": "people on it", "request_id": "r1"}')
+    assert (c.rank, c.reason, c.request_id) == (2, "people on it", "r1")
+    for bad, field in ((b'{"rank": -1}', "rank"), (b'{"rank": 1.5}', "rank"), (b'{"rank": "1"}', "rank"),
+                       (b'{"zone": 1}', "zone")):
+        with pytest.raises(CommandError, match=field):
+            parse_reject_command(bad)
+
+
+def test_redecision_status_payload():
+    m = SurveyMachine()
+    step = {"kind": "switched", "text": "zone 1 rejected; mission to zone 2 verified", "rejected_rank": 1,
+            "zone_rank": 2, "source": "branch", "elapsed_s": 0.4, "by": "mqtt:r1", "ignored": "x"}
+    body = json.loads(encode(redecision_payload(m.status, step, "uav1")))
+    assert body["message"] == step["text"] and body["online"] is True and body["vehicle"] == "uav1"
+    assert body["redecision"] == {k: v for k, v in step.items() if k != "ignored"}
+
+
 @settings(max_examples=400, deadline=None)
 @given(st.one_of(st.binary(max_size=300),
                  st.recursive(st.none() | st.booleans() | st.floats() | st.integers() | st.text(max_size=20),
@@ -127,7 +148,7 @@ def test_cancel_command():
                               max_leaves=12).map(lambda v: json.dumps(v).encode())))
 def test_any_payload_is_either_a_valid_command_or_a_command_error(payload):
     """Hostile bytes never raise anything but CommandError, and an accepted command is in range."""
-    for parse in (parse_survey_command, parse_cancel_command):
+    for parse in (parse_survey_command, parse_cancel_command, parse_reject_command):
         try:
             cmd = parse(payload)
         except CommandError as exc:
