@@ -62,7 +62,8 @@ class TriggerResult:
 @dataclass(frozen=True)
 class RejectResult:
     """``first``/``final`` MAV_RESULTs of a reject; ``zone_rank`` the zone flown to now (final ACK's
-    ``result_param2``); ``reason`` the daemon's last narration (why it refused or failed)."""
+    ``result_param2``); ``reason`` the daemon's last narration (why it refused or failed);
+    ``final_s`` seconds from the first send to the final ACK (``elapsed_s`` adds the narration grace)."""
 
     target: tuple[int, int]
     first: int
@@ -71,6 +72,7 @@ class RejectResult:
     statustext: tuple[str, ...] = ()
     elapsed_s: float = 0.0
     reason: str = ""
+    final_s: float = 0.0
 
     @property
     def ok(self) -> bool:
@@ -253,6 +255,7 @@ async def reject_zone(
                 final, zone_rank = int(m.result), int(m.result_param2)
         if final is None:
             raise LinkError(f"reject: no final result within {timeout_s:g} s")
+        final_s = time.monotonic() - t0
         say(f"result: {RESULT_NAMES.get(final, final)} (zone {zone_rank})")
         grace_end = time.monotonic() + reason_grace_s
         while (left := grace_end - time.monotonic()) > 0:
@@ -262,4 +265,4 @@ async def reject_zone(
         for st in assembler.expire(time.monotonic(), all_pending=True):
             texts.append(st.text)
     return RejectResult(tgt, first, final, zone_rank, tuple(texts), time.monotonic() - t0,
-                        texts[-1] if texts else "")
+                        texts[-1] if texts else "", final_s)

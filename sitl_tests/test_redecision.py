@@ -12,7 +12,6 @@ rejection to the verified new mission (daemon side) and to the final ACK (ground
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -46,9 +45,8 @@ async def test_rejecting_zone_1_mid_trunk_flies_to_zone_2(tmp_path):
             sw = None if s is None else branch_from_here(kept.ddto, kept.flown, nxt, s.pos_enu_m)
             return sw is not None and sw.knot >= 1
         assert await wait_until(mid_trunk, 30.0, 0.05), "the vehicle never flew the trunk"
-        t0 = time.monotonic()
         r = await reject_zone(g, 0, timeout_s=120.0)
-        seen.update(gcs_s=time.monotonic() - t0, result=r, event=daemon.last_redecision)
+        seen.update(gcs_s=r.final_s, result=r, event=daemon.last_redecision)
 
     res = await fly_closed_loop(tmp_path, "culvert", speedup=2.0, in_flight=reject_mid_trunk, flight_timeout_s=90.0)
     r, ev = seen["result"], seen["event"]
