@@ -142,6 +142,10 @@ def solve_from_here(out_dir: Path, config: Config, pos_enu_m: Any, vel_enu_m_s: 
     return result
 
 
+class _AfterUpload(UploadFailed):
+    """A re-decision failure once the upload was tried: its message says what the autopilot holds."""
+
+
 @dataclass
 class _Requester:
     system_id: int
@@ -356,10 +360,11 @@ class SurveyDaemon:
                             rank, kept.zone.rank, elapsed_s=time.monotonic() - t0, by=by)
             self._narrate(ev)
             raise
-        except Exception as exc:  # noqa: BLE001 - a bug or a refusal: the old mission stays, said aloud
+        except Exception as exc:  # noqa: BLE001 - a bug or a refusal, said aloud
             if not isinstance(exc, DropzoneError):
                 log.exception("re-decision after zone %d crashed", rank)
-            ev = Redecision("failed", f"zone {rank}: {type(exc).__name__}: {exc}; old mission stays", rank,
+            tail = "" if isinstance(exc, _AfterUpload) else "; old mission stays"
+            ev = Redecision("failed", f"zone {rank}: {type(exc).__name__}: {exc}{tail}", rank,
                             kept.zone.rank, elapsed_s=time.monotonic() - t0, by=by)
         self._narrate(ev)
         if on_done is not None:
@@ -388,15 +393,18 @@ class SurveyDaemon:
         report: UploadReport = await client.upload_and_verify(items, skip_home=include_home)
         self.last_upload = report
         if not report.ok:
-            raise UploadFailed(f"upload of the mission to zone {zone.rank} failed: {report.error}; previous "
-                               f"mission {report.previous_mission}")
+            tail = "old mission stays" if report.previous_mission == "kept" else f"mission {report.previous_mission}"
+            raise _AfterUpload(f"upload of the mission to zone {zone.rank} failed: {report.error}; {tail}")
         kept.rejected.add(rank)
         if source == "solve":
             kept.ddto = ddto
         kept.flown = flown
         dt = time.monotonic() - t0
         if kept.start:
-            await client.start(flavour)
+            try:
+                await client.start(flavour)
+            except DropzoneError as exc:
+                raise _AfterUpload(f"mission to zone {zone.rank} verified, but not started: {exc}") from exc
         how = "precomputed branch" if source == "branch" else "fresh solve"
         return Redecision("switched", f"zone {rank} rejected; mission to zone {zone.rank} ({how}) verified in "
                           f"{dt:.1f} s", rank, zone.rank, source, dt, by)
@@ -524,7 +532,8 @@ class SurveyDaemon:
         res = self.submit(request)
         if not res.accepted:
             self._ack(src, comp, cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, 0, res.survey_id)
-            self.link.statustext(f"dropzone: busy with survey {res.survey_id}", mavlink.MAV_SEVERITY_WARNING)
+            why = f"busy with survey {res.survey_id}" if res.reason == "busy" else res.reason
+            self.link.statustext(f"dropzone: {why}", mavlink.MAV_SEVERITY_WARNING)
             return
         self._requester = _Requester(src, comp, res.survey_id)
         self._ack(src, comp, cmd, mavlink.MAV_RESULT_ACCEPTED, 0, res.survey_id)
@@ -540,6 +549,7 @@ class SurveyDaemon:
             if self._reject_final is not None and self._reject_final[0] == who:
                 self._reject_final[1]()
                 return
+        self._reject_requester, self._reject_final = who, None
         rank_f = msg.param2
         if not (math.isfinite(rank_f) and rank_f >= 0 and float(rank_f).is_integer()):
             self._ack(src, comp, cmd, mavlink.MAV_RESULT_DENIED)
@@ -557,11 +567,12 @@ class SurveyDaemon:
                 for delay_s in FINAL_ACK_REPEATS_S:
                     loop.call_later(delay_s, send)
 
-        self._reject_requester = who
         verdict = self.reject(int(rank_f), by=f"{src}/{comp}", on_done=done)
         if not verdict.accepted:
-            self._ack(src, comp, cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED if verdict.busy
-                      else mavlink.MAV_RESULT_DENIED, 0, verdict.rank)
+            refusal = functools.partial(self._ack, src, comp, cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+                                        if verdict.busy else mavlink.MAV_RESULT_DENIED, 0, verdict.rank)
+            self._reject_final = (who, refusal)
+            refusal()
             self.link.statustext(f"dropzone: reject refused: {verdict.reason}", mavlink.MAV_SEVERITY_WARNING)
         elif not verdict.done:
             self._ack(src, comp, cmd, mavlink.MAV_RESULT_IN_PROGRESS, 0, verdict.rank)

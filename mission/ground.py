@@ -200,9 +200,14 @@ async def reject_zone(
     retries: int = 5,
     timeout_s: float = 300.0,
     on_line: Callable[[str], None] | None = None,
-    reason_grace_s: float = 0.5,
+    reason_grace_s: float = 1.3,
 ) -> RejectResult:
-    """Reject zone ``rank`` (0 = the one being approached) and wait for the new mission's verdict."""
+    """Reject zone ``rank`` (0 = the one being approached) and wait for the new mission's verdict.
+
+    After the final ACK the link is listened to for ``reason_grace_s`` more: narration still in
+    flight arrives, and the daemon's repeats of the final ACK (up to 1 s later) are used up here
+    instead of answering the next command.
+    """
     if not (isinstance(rank, int) and rank >= 0):
         raise ValueError(f"zone rank must be a non-negative integer, got {rank!r}")
     t0 = time.monotonic()

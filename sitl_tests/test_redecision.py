@@ -11,7 +11,9 @@ rejection to the verified new mission (daemon side) and to the final ACK (ground
 
 from __future__ import annotations
 
+import asyncio
 import json
+import time
 
 import numpy as np
 import pytest
@@ -93,23 +95,30 @@ def _flat_map(center_xy, half_m: float = 60.0, res: float = 1.0):
                              count=known.astype(np.int64), known=known)
 
 
-def _keep_plan(daemon, tmp_path, start_offset_m=(0.0, 0.0)):
+#: A coarse horizon for the kept plans (a quick solve); the daemon's own fresh solves use its config.
+KEPT_PLANNER = {"N": 12, "dt_s": 2.5}
+
+
+async def _keep_plan(daemon, tmp_path, start_offset_m=(0.0, 0.0)):
     """Plan a 3-zone DDTO from just ahead of the vehicle (or ``start_offset_m`` off it) and keep it as a
-    survey would have; OUT/maps.npz is a flat map for a fresh solve."""
+    survey would have; OUT/maps.npz is a flat map for a fresh solve.  Solved off the event loop (the
+    odometry keeps flowing), and returns once the daemon's odometry is fresh again."""
     from mission.daemon import KeptPlan
     from perception.maps_io import save_maps_npz
     from perception.types import Zone
     from planner.ddto import DDTOPlanner
 
     s = daemon.odometry.latest
-    start = s.pos_enu_m + 1.5 * s.vel_enu_m_s + np.array([*start_offset_m, 0.0])  # where it will be shortly
+    start = s.pos_enu_m + 0.5 * s.vel_enu_m_s + np.array([*start_offset_m, 0.0])  # just ahead: it flies onto it
     zones = [Zone(rank=r, xyz=np.array([start[0] + dx, start[1] + dy, 0.0]), T=0.9, J=0.9, reachable=True)
              for r, (dx, dy) in ((1, (14.0, 22.0)), (2, (24.0, 12.0)), (3, (2.0, 26.0)))]
     out = tmp_path / "out"
     out.mkdir(exist_ok=True)
     save_maps_npz(_flat_map(start[:2]), out / "maps.npz")
-    plan = DDTOPlanner(daemon.config.planner, k_max=3).plan(start, s.vel_enu_m_s, zones, 0.0)
+    cfg = daemon.config.planner.model_copy(update=KEPT_PLANNER)
+    plan = await asyncio.to_thread(DDTOPlanner(cfg, k_max=3).plan, start, s.vel_enu_m_s, zones, 0.0)
     daemon.kept = KeptPlan(7, plan, 0, out, daemon.link.origin, start=True)
+    assert await wait_until(lambda: time.monotonic() - daemon.odometry.latest.t < 0.5, 10.0), "odometry stale"
     return plan
 
 
@@ -144,7 +153,7 @@ async def test_reject_switches_to_the_precomputed_branch_then_strikes_and_runs_o
 
     async with rig_factory(fake_pipeline.fails) as rig:
         d = rig.daemon
-        plan = _keep_plan(d, tmp_path)
+        plan = await _keep_plan(d, tmp_path)
         assert plan.trunk_knots >= 1, plan.deferral_knots
         r = await _reject(rig)          # zone 1 is being approached: switch to the branch to zone 2
         assert r.first == mavlink.MAV_RESULT_IN_PROGRESS and r.ok and r.zone_rank == 2, r
@@ -171,16 +180,40 @@ async def test_reject_off_the_planned_path_solves_afresh_from_the_vehicle(rig_fa
 
     async with rig_factory(fake_pipeline.fails) as rig:
         d = rig.daemon
-        plan = _keep_plan(d, tmp_path, start_offset_m=(-8.0, 6.0))  # the vehicle is 10 m off the trunk
-        r = await _reject(rig)
-        assert r.ok and r.zone_rank == 2, r
-        ev = d.last_redecision
-        assert ev.kind == "switched" and ev.source == "solve", ev
+        plan = await _keep_plan(d, tmp_path, start_offset_m=(-8.0, 6.0))  # the vehicle is 10 m off the trunk
+        done = []
+        verdict = d.reject(0, "re-check: water on zone 1", by="onboard", on_done=done.append)  # the onboard API
+        assert verdict.accepted and not verdict.done and verdict.rank == 1, verdict
+        assert await wait_until(lambda: bool(done), 120.0, 0.1), "the re-decision never ended"
+        ev = done[0]
+        assert ev.kind == "switched" and ev.source == "solve" and ev.zone_rank == 2 and ev.by == "onboard", ev
         # the new plan starts where the vehicle was and keeps the zones left as its branches
         assert [z.rank for z in d.kept.ddto.zones] == [2, 3] and d.kept.flown == 0
         end = _mission_end_enu(rig.peer, d.link.origin)
         np.testing.assert_allclose(end[:2], plan.zones[1].xyz[:2], atol=0.6)
         print(f"\nfresh solve: rejection -> verified new mission {ev.elapsed_s:.2f} s")
+
+
+async def test_failed_upload_keeps_the_old_mission_and_a_retry_works(rig_factory, tmp_path):
+    from sitl_tests import fake_pipeline
+
+    async with rig_factory(fake_pipeline.fails, upload_item_timeout_s=0.3, upload_retries=2) as rig:
+        d = rig.daemon
+        await _keep_plan(d, tmp_path)
+        done = []
+        rig.peer.silent.set()  # the autopilot stops answering: the upload cannot complete
+        assert d.reject(0, by="onboard", on_done=done.append).accepted
+        assert await wait_until(lambda: bool(done), 60.0, 0.1)
+        ev = done[0]
+        assert ev.kind == "failed" and "old mission stays" in ev.text, ev
+        assert rig.peer.mission_uploads == 0 and d.kept.rejected == set() and d.kept.flown == 0
+        rig.peer.silent.clear()
+        assert await wait_until(lambda: d.link.connected and time.monotonic() - d.odometry.latest.t < 0.5, 10.0)
+        await _keep_plan(d, tmp_path)  # from where the vehicle is now
+        done.clear()
+        assert d.reject(0, by="onboard", on_done=done.append).accepted
+        assert await wait_until(lambda: bool(done), 60.0, 0.1)
+        assert done[0].kind == "switched" and rig.peer.mission_uploads == 1, done[0]
 
 
 async def test_cancel_param_other_than_0_or_1_is_denied(rig_factory):
@@ -218,7 +251,7 @@ async def test_mqtt_reject_replies_twice_and_narrates_on_status(tmp_path):
             t0 = await w.publish(f"{BASE}/cmd/reject", "")               # nothing flown yet: refused
             no = (await w.wait(f"{BASE}/cmd/reply", lambda d: d["command"] == "reject", t0)).json
             assert no["accepted"] is False and "no plan kept" in no["error"], no
-            plan = _keep_plan(rig.daemon, tmp_path)
+            plan = await _keep_plan(rig.daemon, tmp_path)
             t1 = await w.publish(f"{BASE}/cmd/reject", json.dumps({"rank": 1, "reason": "crowd", "request_id": "rj-1"}))
             first = (await w.wait(f"{BASE}/cmd/reply", lambda d: d["request_id"] == "rj-1", t1)).json
             assert first["accepted"] is True and first["done"] is False and first["rejected_rank"] == 1, first
