@@ -63,7 +63,8 @@ class TriggerResult:
 class RejectResult:
     """``first``/``final`` MAV_RESULTs of a reject; ``zone_rank`` the zone flown to now (final ACK's
     ``result_param2``); ``reason`` the daemon's last narration (why it refused or failed);
-    ``final_s`` seconds from the first send to the final ACK (``elapsed_s`` adds the narration grace)."""
+    ``final_s`` seconds from the first send to the final ACK (``elapsed_s`` adds finding the companion
+    and the narration grace)."""
 
     target: tuple[int, int]
     first: int
@@ -236,6 +237,7 @@ async def reject_zone(
     final: int | None = None
     zone_rank = 0
     with link.subscribe({"COMMAND_ACK", "STATUSTEXT"}, from_companion) as sub:
+        t_send = time.monotonic()
         for attempt in range(retries + 1):
             link.send(link.mav.command_long_encode(tgt[0], tgt[1], cmd, attempt, 1.0, float(rank), 0, 0, 0, 0, 0))
             deadline = time.monotonic() + ack_timeout_s
@@ -260,7 +262,7 @@ async def reject_zone(
                 final, zone_rank = int(m.result), int(m.result_param2)
         if final is None:
             raise LinkError(f"reject: no final result within {timeout_s:g} s")
-        final_s = time.monotonic() - t0
+        final_s = time.monotonic() - t_send
         say(f"result: {RESULT_NAMES.get(final, final)} (zone {zone_rank})")
         grace_end = time.monotonic() + reason_grace_s
         while (left := grace_end - time.monotonic()) > 0:

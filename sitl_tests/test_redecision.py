@@ -1,11 +1,12 @@
-"""In-flight re-decision on the simulated vehicle: reject zone #1 mid-trunk, end hovering over zone #2.
+"""In-flight re-decision on the simulated vehicle: reject zone #1 in flight, end hovering over zone #2.
 
 The closed loop of :mod:`sitl_tests.closed_loop` (sim + daemon + oracle perception, in-process)
 uploads and starts the DDTO mission to the best zone.  While the vehicle is still on the trunk the
 ground station rejects the zone being approached (``MAV_CMD_USER_2`` param1 = 1, param2 = 0, as
 ``dropzone trigger --reject`` sends it); the daemon switches to the precomputed branch to the next
 zone from the vehicle's latest odometry, uploads and verifies it and restarts AUTO; the vehicle ends
-hovering over zone #2, whose ground is safe in the scene's truth.  Printed: the time from the
+hovering over zone #2, whose ground is safe in the scene's truth.  Rejected past the branch point
+instead, the daemon solves afresh from the vehicle's state (in the worker) — same outcome.  Printed: the time from the
 rejection to the verified new mission (daemon side) and to the final ACK (ground-station side).
 """
 
@@ -31,10 +32,11 @@ pytestmark = [pytest.mark.sitl, pytest.mark.timeout(240)]
 HOVER_HEIGHT_M = 5.0  # PlannerConfig.hover_height_m default
 
 
-async def test_rejecting_zone_1_mid_trunk_flies_to_zone_2(tmp_path):
+@pytest.mark.parametrize("when,source", [("mid-trunk", "branch"), ("past the branch point", "solve")])
+async def test_rejecting_zone_1_in_flight_flies_to_zone_2(tmp_path, when, source):
     seen: dict = {}
 
-    async def reject_mid_trunk(sim, daemon, g, res):
+    async def reject_in_flight(sim, daemon, g, res):
         kept = daemon.kept
         assert kept is not None, "the daemon kept no plan after the upload"
         left = remaining_zones(kept.ddto, {kept.zone.rank})
@@ -46,15 +48,21 @@ async def test_rejecting_zone_1_mid_trunk_flies_to_zone_2(tmp_path):
             s = daemon.odometry.latest
             sw = None if s is None else branch_from_here(kept.ddto, kept.flown, nxt, s.pos_enu_m)
             return sw is not None and sw.knot >= 1
-        assert await wait_until(mid_trunk, 30.0, 0.05), "the vehicle never flew the trunk"
+
+        def past_branch_point() -> bool:  # on its way to zone 1, off the part shared with zone 2's branch
+            s = daemon.odometry.latest
+            return (s is not None and branch_from_here(kept.ddto, kept.flown, nxt, s.pos_enu_m) is None
+                    and float(np.hypot(*(s.pos_enu_m[:2] - kept.zone.xyz[:2]))) > 2.0)
+        ready = mid_trunk if source == "branch" else past_branch_point
+        assert await wait_until(ready, 30.0, 0.05), f"the vehicle was never {when}"
         r = await reject_zone(g, 0, timeout_s=120.0)
         seen.update(gcs_s=r.final_s, result=r, event=daemon.last_redecision)
 
-    res = await fly_closed_loop(tmp_path, "culvert", speedup=2.0, in_flight=reject_mid_trunk, flight_timeout_s=90.0)
+    res = await fly_closed_loop(tmp_path, "culvert", speedup=2.0, in_flight=reject_in_flight, flight_timeout_s=90.0)
     r, ev = seen["result"], seen["event"]
     assert r.first == mavlink.MAV_RESULT_IN_PROGRESS and r.ok, r
     assert r.zone_rank == seen["second"], (r, seen)
-    assert ev.kind == "switched" and ev.source == "branch", ev  # mid-trunk: the precomputed branch
+    assert ev.kind == "switched" and ev.source == source, ev  # mid-trunk: the precomputed branch, else a solve
     assert ev.rejected_rank == seen["first"] and ev.zone_rank == seen["second"]
     assert any("rejected" in t for t in r.statustext), r.statustext  # narrated to the ground station
     assert res.upload is not None and res.upload.ok and res.upload.verified, res.upload
@@ -72,7 +80,7 @@ async def test_rejecting_zone_1_mid_trunk_flies_to_zone_2(tmp_path):
     truth = read_terrain(res.scene / "groundtruth" / "terrain.npz")
     radius = float(report.get("zone_settings", {}).get("footprint_radius_m", 1.0))
     assert footprint_safe_in_truth(truth, pos[:2], radius), (pos, radius)
-    print(f"\nrejected zone {seen['first']} mid-trunk (trunk {seen['trunk']} knots) -> zone {seen['second']}: "
+    print(f"\nrejected zone {seen['first']} {when} (trunk {seen['trunk']} knots, {source}) -> zone {seen['second']}: "
           f"rejection -> verified new mission {ev.elapsed_s:.2f} s (daemon), -> final ACK {seen['gcs_s']:.2f} s "
           f"(ground station); hover error {horiz:.2f} m, height {height:.1f} m")
 
