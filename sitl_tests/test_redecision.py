@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,6 +31,7 @@ from sitl_tests.conftest import wait_until
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(240)]
 
 HOVER_HEIGHT_M = 5.0  # PlannerConfig.hover_height_m default
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("when,source", [("mid-trunk", "branch"), ("past the branch point", "solve")])
@@ -146,6 +148,20 @@ async def _reject(rig, rank=0):
         return await reject_zone(g, rank, timeout_s=120.0)
 
 
+async def _cli_reject(rig, *args: str) -> tuple[int, str]:
+    """``dropzone trigger --reject ARGS`` as a separate process: (exit code, stdout + stderr)."""
+    import os
+    import sys
+
+    repo = REPO
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "mission.cli", "trigger", "--connect", f"udpout:127.0.0.1:{rig.gcs_port}",
+        "--timeout", "60", "--reject", *args, cwd=repo, stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.STDOUT, env={**os.environ, "PYTHONPATH": str(repo)})
+    out, _ = await asyncio.wait_for(proc.communicate(), 90)
+    return int(proc.returncode or 0), out.decode()
+
+
 async def test_reject_without_a_kept_plan_is_denied_with_the_reason(rig_factory):
     from sitl_tests import fake_pipeline
 
@@ -153,6 +169,8 @@ async def test_reject_without_a_kept_plan_is_denied_with_the_reason(rig_factory)
         r = await _reject(rig)
         assert r.final == mavlink.MAV_RESULT_DENIED and not r.ok, r
         assert "no plan kept" in r.reason, r.statustext
+        rc, text = await _cli_reject(rig)  # `dropzone trigger --reject`: a failing exit code and the reason
+        assert rc != 0 and "MAV_RESULT_DENIED" in text and "no plan kept" in text, text
         assert rig.peer.mission_uploads == 0
 
 
@@ -173,8 +191,8 @@ async def test_reject_switches_to_the_precomputed_branch_then_strikes_and_runs_o
         end = _mission_end_enu(rig.peer, d.link.origin)
         np.testing.assert_allclose(end[:2], plan.zones[1].xyz[:2], atol=0.6)
         assert abs(end[2] - (plan.zones[1].xyz[2] + d.config.planner.hover_height_m)) < 0.6
-        r = await _reject(rig, 3)       # not the zone approached: struck, the mission stays
-        assert r.first == mavlink.MAV_RESULT_ACCEPTED and r.zone_rank == 2, r
+        rc, text = await _cli_reject(rig, "3")  # not the zone approached: struck, the mission stays
+        assert rc == 0 and "now flying to zone 2" in text and "zone 3 rejected" in text, text
         assert d.kept.rejected == {1, 3} and rig.peer.mission_uploads == 1
         r = await _reject(rig, 1)       # already rejected
         assert r.final == mavlink.MAV_RESULT_DENIED and "already rejected" in r.reason, r
