@@ -168,6 +168,8 @@ class KeptPlan:
     origin: tuple[float, float, float]
     start: bool
     rejected: set[int] = field(default_factory=set)
+    items: int = 0          # items of the mission uploaded for it (its last one is the deployment action)
+    action: str = "winch"
 
     @property
     def zone(self) -> Zone:
@@ -254,6 +256,7 @@ class SurveyDaemon:
         self._reject_task: asyncio.Task | None = None
         self._reject_requester: tuple[int, int] | None = None
         self._reject_final: tuple[tuple[int, int], Callable[[], None]] | None = None
+        self._mission_current: tuple[int, int] | None = None  # the autopilot's MISSION_CURRENT (seq, total)
         self.refused: dict[str, int] = {}  # reason -> commands refused for it
         self._commands = link.subscribe({"COMMAND_LONG"}, self._addressed, maxsize=64)
         self.require_signing = self.cfg.signing_key_file is not None
@@ -283,6 +286,11 @@ class SurveyDaemon:
         self._cancel_reason = reason
         task.cancel()
         return True
+
+    @property
+    def mission_current(self) -> tuple[int, int] | None:
+        """The autopilot's last MISSION_CURRENT (seq, total) since the last upload, or None."""
+        return self._mission_current
 
     def add_redecision_listener(self, fn: Callable[[Redecision], None]) -> Callable[[], None]:
         """Call ``fn`` with every step of a re-decision; returns the remover."""
@@ -317,6 +325,11 @@ class SurveyDaemon:
             return RejectVerdict(False, rank, f"zone {rank} was already rejected")
         if rank not in ranks:
             return RejectVerdict(False, rank, f"zone {rank} is not in the kept plan (zones {ranks})")
+        cur = self._mission_current
+        if (rank == current and kept.action == "winch" and kept.items and cur is not None
+                and cur[0] >= kept.items - 1 and cur[1] in (0, kept.items)):
+            return RejectVerdict(False, rank, f"deployment under way (winch item {cur[0]} current): zone {rank} "
+                                 "is not left with the winch out")
         why = f": {reason}" if reason else ""
         if rank != current:  # a zone not being approached: strike it, the mission stays
             kept.rejected.add(rank)
@@ -392,6 +405,8 @@ class SurveyDaemon:
         client = MissionClient(self.link, self.cfg.upload_item_timeout_s, self.cfg.upload_retries, "keep")
         report: UploadReport = await client.upload_and_verify(items, skip_home=include_home)
         self.last_upload = report
+        if report.ok:
+            self._mission_current, kept.items = None, len(items)
         if not report.ok:
             tail = "old mission stays" if report.previous_mission == "kept" else f"mission {report.previous_mission}"
             raise _AfterUpload(f"upload of the mission to zone {zone.rank} failed: {report.error}; {tail}")
@@ -450,6 +465,8 @@ class SurveyDaemon:
     def _on_link_message(self, msg: Any) -> None:
         if self.link.from_autopilot(msg):  # odometry from anyone else on the link is ignored
             self.assembler.handle(msg)
+            if msg.get_type() == "MISSION_CURRENT":
+                self._mission_current = (int(msg.seq), int(getattr(msg, "total", 0) or 0))
 
     def _on_link_event(self, ev: LinkEvent) -> None:
         if ev.kind == "reboot":
@@ -722,7 +739,9 @@ class SurveyDaemon:
         link.statustext(f"dropzone {survey_id}: mission of {len(items)} items uploaded and verified")
         ddto = getattr(result, "ddto", None)
         if ddto is not None and len(ddto.zones) > 0:
-            self.kept = KeptPlan(survey_id, ddto, 0, Path(result.out_dir), origin, request.start)
+            self._mission_current = None
+            self.kept = KeptPlan(survey_id, ddto, 0, Path(result.out_dir), origin, request.start, items=len(items),
+                                 action=cfg.deploy_action)
         if request.start:
             await client.start(flavour)
             summary["started"] = True

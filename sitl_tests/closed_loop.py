@@ -68,8 +68,10 @@ class LoopResult:
 
 
 #: ``in_flight(sim, daemon, gcs_link, result)``: what a test does once the mission is uploaded and
-#: started (the ground-station link still open); the loop then waits for the last mission uploaded.
-InFlight = Callable[[Any, SurveyDaemon, MavlinkLink, LoopResult], Awaitable[None]]
+#: started (the ground-station link still open).  It returns the number of entries of the sim's
+#: ``reached`` list from before the last mission it had uploaded (None: all, when it returns); the
+#: loop then waits for that mission's last item among the later entries.
+InFlight = Callable[[Any, SurveyDaemon, MavlinkLink, LoopResult], Awaitable[int | None]]
 
 
 def make_scene(root: Path, kind: str, seed: int = 0) -> Path:
@@ -136,7 +138,7 @@ async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed:
     """One closed loop on the sim (see the module docstring); returns when the mission is flown or timed out.
 
     ``in_flight`` runs once the mission is uploaded (see :data:`InFlight`); the mission then counts
-    as flown when the last item of the mission on the vehicle is reached after it returned.
+    as flown when the last item of the mission on the vehicle is reached after the mark it returns.
     """
     t0 = time.monotonic()
     scene = make_scene(tmp_path, kind, seed)
@@ -175,9 +177,9 @@ async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed:
                         t2 = time.monotonic()
                         reached_before = 0
                         if in_flight is not None and res.upload is not None and res.upload.ok:
-                            await in_flight(sim, daemon, g, res)
+                            mark = await in_flight(sim, daemon, g, res)
                             res.upload = daemon.last_upload
-                            reached_before = len(sim.state().reached)
+                            reached_before = len(sim.state().reached) if mark is None else mark
 
                         def flown() -> bool:
                             st = sim.state()

@@ -59,6 +59,13 @@ async def test_rejecting_zone_1_in_flight_flies_to_zone_2(tmp_path, when, source
         assert await wait_until(ready, 30.0, 0.05), f"the vehicle was never {when}"
         r = await reject_zone(g, 0, timeout_s=120.0)
         seen.update(gcs_s=r.final_s, result=r, event=daemon.last_redecision)
+        # once the vehicle is over zone #2 and the winch item runs, zone #2 is not left any more
+        st = sim.state()
+        n, mark = st.mission_count, len(st.reached)
+        assert await wait_until(lambda: (n - 1) in sim.state().reached[mark:], 90.0, 0.1), "new mission not flown"
+        assert await wait_until(lambda: (daemon.mission_current or (0,))[0] == n - 1, 5.0, 0.05)
+        seen["late"] = await reject_zone(g, 0, timeout_s=30.0)
+        return mark
 
     res = await fly_closed_loop(tmp_path, "culvert", speedup=2.0, in_flight=reject_in_flight, flight_timeout_s=90.0)
     r, ev = seen["result"], seen["event"]
@@ -67,6 +74,8 @@ async def test_rejecting_zone_1_in_flight_flies_to_zone_2(tmp_path, when, source
     assert ev.kind == "switched" and ev.source == source, ev  # mid-trunk: the precomputed branch, else a solve
     assert ev.rejected_rank == seen["first"] and ev.zone_rank == seen["second"]
     assert any("rejected" in t for t in r.statustext), r.statustext  # narrated to the ground station
+    late = seen["late"]
+    assert late.final == mavlink.MAV_RESULT_DENIED and "deployment under way" in late.reason, late
     assert res.upload is not None and res.upload.ok and res.upload.verified, res.upload
     assert res.summary.get("flown") is True, res.summary
     # the vehicle hovers over zone #2, on ground that is safe in the truth
