@@ -30,7 +30,8 @@ vehicle is still on the part of its path that branch shares (:func:`planner.repl
 else a fresh DDTO solve over the zones left (in the worker process), then uploads and verifies the
 new mission (the old one stays when that fails) and switches to AUTO again when the survey was asked
 to start it.  MAVLink answers: IN_PROGRESS, then ACCEPTED (``result_param2`` = the new zone's rank)
-or FAILED; a refusal (no plan kept, no zone left, unknown rank) is DENIED, a survey or re-decision
+or FAILED; a refusal (no plan kept, no zone left, unknown rank, the winch item already current) is
+DENIED, a survey or re-decision
 running TEMPORARILY_REJECTED, each with a STATUSTEXT reason.  Every step is narrated (STATUSTEXT and
 :meth:`SurveyDaemon.add_redecision_listener`, which the MQTT bridge publishes on ``status``).
 
