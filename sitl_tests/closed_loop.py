@@ -16,7 +16,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,7 +41,7 @@ from planner.zone_metrics import footprint_safe_in_truth, zone_metrics_from_repo
 from sitl_tests.conftest import gcs, wait_until
 from sitl_tests.netutil import free_udp_port
 
-__all__ = ["LoopResult", "make_scene", "survey_area", "loop_config", "fly_closed_loop", "trigger_and_follow", "check_outcome"]
+__all__ = ["LoopResult", "InFlight", "make_scene", "survey_area", "loop_config", "fly_closed_loop", "trigger_and_follow", "check_outcome"]
 
 FRAME_SIZE = (240, 180)
 
@@ -67,6 +67,13 @@ class LoopResult:
     @property
     def out(self) -> Path:
         return Path(self.summary["out"])
+
+
+#: ``in_flight(sim, daemon, gcs_link, result)``: what a test does once the mission is uploaded and
+#: started (the ground-station link still open).  It returns the number of entries of the sim's
+#: ``reached`` list from before the last mission it had uploaded (None: all, when it returns); the
+#: loop then waits for that mission's last item among the later entries.
+InFlight = Callable[[Any, SurveyDaemon, MavlinkLink, LoopResult], Awaitable[int | None]]
 
 
 def make_scene(root: Path, kind: str, seed: int = 0, size: tuple[int, int] = FRAME_SIZE) -> Path:
@@ -130,10 +137,13 @@ async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed:
                           strict_readback: bool = False,
                           survey_s: float = 8.0, max_frames: int = 0, flight_timeout_s: float = 40.0,
                           log: Callable[[str], None] = print, oracle: str | None = "all",
-                          frame_size: tuple[int, int] = FRAME_SIZE, pipeline_timeout_s: float = 90.0) -> LoopResult:
+                          frame_size: tuple[int, int] = FRAME_SIZE, pipeline_timeout_s: float = 90.0,
+                          in_flight: InFlight | None = None) -> LoopResult:
     """One closed loop on the sim (see the module docstring); returns when the mission is flown or timed out.
 
     ``oracle`` None runs the configured CPU perception backends on the captured frames.
+    ``in_flight`` runs once the mission is uploaded (see :data:`InFlight`); the mission then counts
+    as flown when the last item of the mission on the vehicle is reached after the mark it returns.
     """
     t0 = time.monotonic()
     scene = make_scene(tmp_path, kind, seed, frame_size)
@@ -164,19 +174,24 @@ async def fly_closed_loop(tmp_path: Path, kind: str, *, loss: float = 0.0, seed:
                     t1 = time.monotonic()
                     async with gcs(gcs_port) as g:
                         await trigger_and_follow(g, daemon, survey_s, max_frames, pipeline_timeout_s, res)
-                    res.times["trigger_to_upload"] = time.monotonic() - t1
-                    status = daemon.machine.status
-                    res.summary = status.result if isinstance(status.result, dict) else {}
-                    res.upload = daemon.last_upload
-                    log(f"{kind}: daemon {status.state.name}: {status.message} {status.error or ''}")
-                    t2 = time.monotonic()
+                        res.times["trigger_to_upload"] = time.monotonic() - t1
+                        status = daemon.machine.status
+                        res.summary = status.result if isinstance(status.result, dict) else {}
+                        res.upload = daemon.last_upload
+                        log(f"{kind}: daemon {status.state.name}: {status.message} {status.error or ''}")
+                        t2 = time.monotonic()
+                        reached_before = 0
+                        if in_flight is not None and res.upload is not None and res.upload.ok:
+                            mark = await in_flight(sim, daemon, g, res)
+                            res.upload = daemon.last_upload
+                            reached_before = len(sim.state().reached) if mark is None else mark
 
-                    def flown() -> bool:
-                        st = sim.state()
-                        return st.mission_count > 1 and (st.mission_count - 1) in st.reached
+                        def flown() -> bool:
+                            st = sim.state()
+                            return st.mission_count > 1 and (st.mission_count - 1) in st.reached[reached_before:]
 
-                    if res.upload is not None and res.upload.ok:
-                        await wait_until(flown, flight_timeout_s, 0.1)
+                        if res.upload is not None and res.upload.ok:
+                            await wait_until(flown, flight_timeout_s, 0.1)
                     res.times["flight"] = time.monotonic() - t2
                     st = sim.state()
                     res.final_enu_m = np.array([st.pos_ned_m[1], st.pos_ned_m[0], -st.pos_ned_m[2]])
