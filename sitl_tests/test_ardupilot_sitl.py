@@ -122,3 +122,61 @@ async def test_closed_loop_against_ardupilot_sitl(tmp_path, which):
           f"zone error {metrics['horizontal_error_m']} m, height {metrics['height_above_zone_m']} m; wall "
           + ", ".join(f"{k} {v:.1f} s" for k, v in res.times.items())
           + ("; final ACK lost" if res.final_ack_lost else ""))
+
+
+#: Items whose storage the recorded round trip does not show (nonzero parameters ArduCopter may
+#: drop, round or keep): the table in mission/autopilot_storage.py predicts each read-back.
+PROBE_ITEMS = [
+    (16, 6, (3.7, 2.0, 1.5, 45.0), 12.3456),  # waypoint: hold, acceptance, pass radius, yaw
+    (17, 6, (0.0, 0.0, -12.6, 0.0), 8.0),  # loiter unlimited, radius 12.6 m counter-clockwise
+    (19, 6, (7.9, 0.0, -1.0, 1.0), 6.5),  # loiter time, counter-clockwise, x-track from exit
+    (21, 6, (3.0, 0.0, 0.0, 0.0), 0.0),  # land, abort altitude 3 m
+    (178, 2, (0.0, 4.25, 55.0, 0.0), 0.0),  # change speed: airspeed type, 4.25 m/s, throttle 55 %
+    (42600, 2, (1.0, 2.0, 3.25, 0.75), 0.0),  # winch: number, rate-control action, length, rate
+]
+
+
+@pytest.mark.parametrize("which", ["ardupilot", "fake"])
+async def test_storage_table_predicts_every_read_back(tmp_path, which):
+    """Upload items with distinctive parameters and require the read-back to be exactly what the
+    ArduPilot storage table predicts (and verified by meaning)."""
+    from mission.autopilot_storage import ARDUPILOT
+    from mission.mission_items import MissionItem
+    from mission.upload import MissionClient
+    from perception.errors import UploadFailed
+
+    if which == "ardupilot" and BINARY is None:
+        pytest.skip(WHY)
+    binary = BINARY if which == "ardupilot" else FAKE
+    probes = PROBE_ITEMS if which == "ardupilot" else [p for p in PROBE_ITEMS if p[0] != 17]  # the sim flies no LOITER_UNLIM
+    lat, lon = -353632621, 1491652374
+    items = [MissionItem(0, 0, 16, x=lat, y=lon, z=584.0)]
+    for k, (cmd, frame, p, z) in enumerate(probes, start=1):
+        pos = (lat + 100 * k, lon + 100 * k) if frame != 2 else (0, 0)
+        items.append(MissionItem(k, frame, cmd, *p, *pos, z))
+    with ardupilot_sitl(tmp_path / "sitl", binary, None):
+        async with contextlib.AsyncExitStack() as stack:
+            gcs = await open_link(stack, "tcp:127.0.0.1:5760", system_id=255, component_id=190,
+                                  mav_type=mavlink.MAV_TYPE_GCS, stream_rate_hz=None, adopt_system_id=False,
+                                  link_timeout_s=5.0)
+            client = MissionClient(gcs, item_timeout_s=1.0, retries=5)
+            deadline = time.monotonic() + 60.0
+            while True:  # SITL refuses missions (NO_SPACE) until its storage is up, a few seconds after boot
+                try:
+                    await client.upload(items)
+                    break
+                except UploadFailed:
+                    if time.monotonic() > deadline:
+                        raise
+                    await asyncio.sleep(2.0)
+            back = await client.download(expected_count=len(items))
+    rows = []
+    for sent, got in zip(items[1:], back[1:], strict=True):
+        want = ARDUPILOT.stored(sent)
+        rows.append(f"{sent.command}: sent {[sent.param1, sent.param2, sent.param3, sent.param4]} frame {sent.frame}"
+                    f" -> {[got.param1, got.param2, got.param3, got.param4]} frame {got.frame} z {got.z:.4f}")
+        assert ARDUPILOT.difference(sent, got) == "", rows[-1]
+        assert got.frame == want.frame, rows[-1]
+        assert [got.param1, got.param2, got.param3, got.param4] == pytest.approx(
+            [want.param1, want.param2, want.param3, want.param4], abs=1e-5), rows[-1]
+    print("\n" + "\n".join(rows))
