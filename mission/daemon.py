@@ -152,6 +152,18 @@ class _Requester:
     system_id: int
     component_id: int
     survey_id: int
+    params: tuple[float, ...] = ()  # param1..7 of the command that started the survey
+
+    def resent(self, msg: Any, src: int, comp: int) -> bool:
+        """True when ``msg`` is a retransmission of that command: same sender, confirmation > 0 and the
+        same parameters (a ground station numbers its new commands from 0, but one whose first send
+        was lost starts at 1: only the parameters tell a new survey from a retransmission)."""
+        return (msg.confirmation > 0 and (self.system_id, self.component_id) == (src, comp)
+                and self.params == _command_params(msg))
+
+
+def _command_params(msg: Any) -> tuple[float, ...]:
+    return tuple(float(getattr(msg, f"param{k}")) for k in range(1, 8))
 
 
 @dataclass
@@ -531,14 +543,12 @@ class SurveyDaemon:
             self._ack(src, comp, cmd, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_FAILED)
             return
         r = self._requester
-        if (self.machine.busy and msg.confirmation > 0 and r is not None
-                and (r.system_id, r.component_id) == (src, comp)):
+        if self.machine.busy and r is not None and r.resent(msg, src, comp):
             # A retransmission of the command that started this survey (our ACK was lost).
             self._ack(src, comp, cmd, mavlink.MAV_RESULT_ACCEPTED, 0, r.survey_id)
             return
         last = self._last_final
-        if (not self.machine.busy and msg.confirmation > 0 and last is not None
-                and (last[0].system_id, last[0].component_id) == (src, comp)):
+        if not self.machine.busy and last is not None and last[0].resent(msg, src, comp):
             last[1]()  # a retransmission after the survey ended: the final result again
             return
         try:
@@ -553,7 +563,7 @@ class SurveyDaemon:
             why = f"busy with survey {res.survey_id}" if res.reason == "busy" else res.reason
             self.link.statustext(f"dropzone: {why}", mavlink.MAV_SEVERITY_WARNING)
             return
-        self._requester = _Requester(src, comp, res.survey_id)
+        self._requester = _Requester(src, comp, res.survey_id, _command_params(msg))
         self._ack(src, comp, cmd, mavlink.MAV_RESULT_ACCEPTED, 0, res.survey_id)
 
     def _on_reject_command(self, msg: Any) -> None:

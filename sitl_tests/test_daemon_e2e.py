@@ -140,3 +140,25 @@ async def test_pipeline_stopping_early_is_reported(rig_factory):
         assert res.final == mavlink.MAV_RESULT_FAILED
         assert "stopped after 'reconstruct'" in rig.daemon.machine.status.error
         assert rig.peer.mission_uploads == 0
+
+
+async def test_a_retransmission_is_told_from_a_new_survey_by_its_parameters(rig_factory):
+    """confirmation > 0 with the same parameters repeats the answer; a new survey whose first send was
+    lost (so it arrives with confirmation 1) is a new survey, not a replay of the last result."""
+    async with rig_factory(fake_pipeline.plan_from_bundle) as rig, gcs(rig.gcs_port) as g:
+        first = await trigger_survey(g, 1.0, 0, 0, wait=True, timeout_s=30)
+        assert first.ok and first.survey_id == 1
+        tgt = first.target
+
+        async def send(conf: int, duration: float) -> tuple[int, int]:
+            with g.subscribe({"COMMAND_ACK"}, lambda m: m.command == mavlink.MAV_CMD_USER_1) as sub:
+                g.send(g.mav.command_long_encode(tgt[0], tgt[1], mavlink.MAV_CMD_USER_1, conf, duration, 0, 0, 0, 0,
+                                                 0, 0))
+                ack = await sub.get(5.0)
+            assert ack is not None
+            return int(ack.result), int(ack.result_param2)
+
+        assert await send(2, 1.0) == (mavlink.MAV_RESULT_ACCEPTED, 1)  # the same command again: survey 1's result
+        result, survey = await send(1, 2.0)  # different parameters: a new survey
+        assert (result, survey) == (mavlink.MAV_RESULT_ACCEPTED, 2)
+        assert await wait_until(lambda: not rig.daemon.machine.busy, 30)
