@@ -12,8 +12,9 @@ each cluster is then judged on the metric cloud around it:
   face: the cluster itself spans at least ``min_face_m`` of height (a mouth the UGV could drive
   into, seen down its face) with ground rising on at least ``min_slope_share`` of the sectors
   (a slope of earth, not a building or a bush beside a shadow);
-* **vetoes**: an opening well above the local ground (a roof top, a vehicle's roof), or one with
-  vehicle points close around it, is no entrance (vehicle points never count as relief).
+* **vetoes**: an opening well above the local ground that is no face in a slope (a roof top, a
+  vehicle's roof), or one with vehicle points close around it, is no entrance (vehicle points
+  never count as relief).
 
 Confidence = appearance x (0.5 + 0.5 x geometric score); a cluster is credible when it has
 geometric evidence, passes the vetoes and reaches ``min_confidence``.  With none credible the
@@ -128,7 +129,7 @@ def _judge(cloud: SemanticCloud, members: np.ndarray, tree: cKDTree, max_points:
     conf = appearance * (0.5 + 0.5 * max(enclosure, min(1.0, face / 1.5) if is_face else 0.0))
     if vehicle > p.max_vehicle_share:
         verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
-    elif above > p.max_above_ground_m:
+    elif above > p.max_above_ground_m and not is_face:  # a mouth's face in a slope spans its height
         verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
     elif enclosure < p.min_enclosure and not is_face:
         verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
