@@ -32,7 +32,7 @@ from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 from urllib.parse import unquote, urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -255,31 +255,30 @@ def _validation_reason(exc: ValidationError) -> str:
     return "; ".join(parts)
 
 
+_M = TypeVar("_M", bound=BaseModel)
+
+
+def _parse(model: type[_M], what: str, payload: bytes | bytearray, max_bytes: int, allow_empty: bool) -> _M:
+    data = _load_json(payload, max_bytes, allow_empty=allow_empty)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise CommandError(f"invalid {what} command: {_validation_reason(exc)}") from None
+
+
 def parse_survey_command(payload: bytes | bytearray, max_bytes: int = 4096) -> SurveyCommand:
     """Validate a ``cmd/survey`` payload (``CommandError`` with a short, input-free reason)."""
-    data = _load_json(payload, max_bytes, allow_empty=False)
-    try:
-        return SurveyCommand.model_validate(data)
-    except ValidationError as exc:
-        raise CommandError(f"invalid survey command: {_validation_reason(exc)}") from None
+    return _parse(SurveyCommand, "survey", payload, max_bytes, allow_empty=False)
 
 
 def parse_cancel_command(payload: bytes | bytearray, max_bytes: int = 4096) -> CancelCommand:
     """Validate a ``cmd/cancel`` payload (empty is allowed)."""
-    data = _load_json(payload, max_bytes, allow_empty=True)
-    try:
-        return CancelCommand.model_validate(data)
-    except ValidationError as exc:
-        raise CommandError(f"invalid cancel command: {_validation_reason(exc)}") from None
+    return _parse(CancelCommand, "cancel", payload, max_bytes, allow_empty=True)
 
 
 def parse_reject_command(payload: bytes | bytearray, max_bytes: int = 4096) -> RejectCommand:
     """Validate a ``cmd/reject`` payload (empty is allowed: reject the zone being approached)."""
-    data = _load_json(payload, max_bytes, allow_empty=True)
-    try:
-        return RejectCommand.model_validate(data)
-    except ValidationError as exc:
-        raise CommandError(f"invalid reject command: {_validation_reason(exc)}") from None
+    return _parse(RejectCommand, "reject", payload, max_bytes, allow_empty=True)
 
 
 def survey_request(cmd: SurveyCommand) -> SurveyRequest:
