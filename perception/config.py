@@ -67,7 +67,8 @@ class ScaleConfig(_Section):
         None, description="Cauchy kernel width for displacement residuals (m); null: sized from the odometry noise")
     kernel_noise_factor: Pos = Field(
         2.0, description="automatic kernel width = this × the displacement residual the odometry noise explains")
-    min_kernel_m: Pos = Field(0.1, description="floor of the automatic kernel width (reconstruction noise) (m)")
+    min_kernel_m: Pos = Field(0.25, description="floor of the automatic kernel width "
+                                                "(reconstruction noise, frame-stamp jitter) (m)")
     min_inlier_ratio: Unit = Field(0.5, description="refuse the fit when fewer displacements are inliers")
     min_inliers: Annotated[int, Field(ge=3)] = Field(12, description="refuse the fit with fewer inlier displacements")
     max_residual_ratio: Pos = Field(

@@ -438,7 +438,7 @@ def fit_relative_sim3(
     robust: bool = False,
     robust_scale_m: float | None = None,
     kernel_noise_factor: float = 2.0,
-    min_kernel_m: float = 0.1,
+    min_kernel_m: float = 0.25,
     min_displacement_m: float = 2.0,
     min_noise_ratio: float = 10.0,
     noise_m: float | None = None,
