@@ -80,6 +80,17 @@ class RejectResult:
         return self.final == mavlink.MAV_RESULT_ACCEPTED
 
 
+
+def _ends_a_survey(ack) -> bool:
+    """Whether a survey COMMAND_ACK is a survey's final result (the daemon repeats it for a while).
+
+    A command seen for the first time is answered ACCEPTED with progress 0, or refused, never with
+    FAILED, CANCELLED or a 100 % ACCEPTED: those only answer a retransmission after the end.
+    """
+    return ack.result in (mavlink.MAV_RESULT_FAILED, MAV_RESULT_CANCELLED) or (
+        ack.result == mavlink.MAV_RESULT_ACCEPTED and ack.progress == 100)
+
+
 async def find_companion(link: MavlinkLink, component_id: int = 191, timeout_s: float = 10.0) -> tuple[int, int]:
     """(system, component) of the first HEARTBEAT from ``component_id``."""
     with link.subscribe({"HEARTBEAT"}, lambda m: m.get_srcComponent() == component_id) as sub:
@@ -150,6 +161,8 @@ async def trigger_survey(
                     break
                 if narrated(m):
                     continue
+                if attempt == 0 and _ends_a_survey(m):
+                    continue  # the last survey's repeated final ACK: no answer to a command sent just now
                 first, survey_id = int(m.result), int(m.result_param2)
                 if first == mavlink.MAV_RESULT_IN_PROGRESS:  # the ACCEPTED ACK was lost on the way
                     first = mavlink.MAV_RESULT_ACCEPTED

@@ -1,7 +1,7 @@
 """Deployment-zone selection (paper Sec. IV-B.4) with footprint safety and UGV reachability.
 
-Candidates are cells within ``r_max_m`` of the target whose whole landing footprint — the disk of
-``footprint_radius_m`` about the cell centre — is known, has T >= ``T_th`` everywhere, lies on the
+Candidates are cells within ``r_max_m`` of the target whose whole landing footprint — every cell the disk of
+``footprint_radius_m`` about the cell centre overlaps — is known, has T >= ``T_th`` everywhere, lies on the
 grid, and keeps ``footprint_radius_m + res/2`` of clearance from every obstacle cell centre (the
 half cell covers the obstacle cell's own extent).  All of that is one erosion of the good-cell mask
 with a disk kernel (OpenCV), not a per-cell loop.
@@ -104,10 +104,12 @@ class Candidates:
 
 
 def disk_kernel(radius_m: float, res: float) -> np.ndarray:
-    """Square uint8 kernel (2r+1, 2r+1): 1 on cells whose centre lies within ``radius_m`` of the middle."""
-    r = int(np.floor(radius_m / res + 1e-9))
-    off = np.arange(-r, r + 1) * res
-    return (np.hypot(off[None, :], off[:, None]) <= radius_m + 1e-9).astype(np.uint8)
+    """Square uint8 kernel (2r+1, 2r+1): 1 on every cell the disk of ``radius_m`` about the middle
+    cell's centre overlaps (not only those whose centre it holds: the map's cells are ``res`` wide,
+    and a boundary seen one cell off must not leave a hazard just outside the kernel)."""
+    r = int(np.floor(radius_m / res + 0.5 + 1e-9))
+    gap = np.maximum(np.abs(np.arange(-r, r + 1)) * res - 0.5 * res, 0.0)  # centre to the cell's near edge
+    return (np.hypot(gap[None, :], gap[:, None]) <= radius_m + 1e-9).astype(np.uint8)
 
 
 def footprint_safe(tmap: TraversabilityMap, cfg: ZoneConfig) -> tuple[np.ndarray, np.ndarray]:

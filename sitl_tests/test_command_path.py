@@ -122,3 +122,40 @@ async def test_the_failure_reason_reaches_the_ground_station_whole(tmp_path):
     ascii_reason = (LONG_REASON.replace("≥", ">=").replace("×", "x").replace("°", " deg").replace("—", "-"))
     assert ascii_reason in res.reason, res.log
     assert res.reason.isascii()
+
+
+def _scripted_companion(port: int, answers: list[tuple[int, int, int]], stop) -> None:
+    """A companion on UDP ``port`` answering the first survey command with ``answers`` (result,
+    progress, survey id) in order, as fast as it can."""
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=191)
+    try:
+        while not stop.is_set():
+            m = conn.recv_match(type="COMMAND_LONG", blocking=True, timeout=0.1)
+            if m is not None and m.command == MAV_CMD_SURVEY:
+                for result, progress, survey in answers:
+                    conn.mav.command_ack_send(MAV_CMD_SURVEY, result, progress, survey, m.get_srcSystem(),
+                                              m.get_srcComponent())
+                return
+    finally:
+        conn.close()
+
+
+async def test_the_last_surveys_repeated_final_ack_is_not_taken_for_the_answer():
+    """The daemon repeats a survey's final ACK (0.3 s and 1 s after it); one arriving just after a
+    new survey command was sent is not that command's answer: the ground station waits for its own."""
+    import threading
+
+    from sitl_tests.netutil import free_udp_port
+
+    ml = mavutil.mavlink
+    port, stop = free_udp_port(), threading.Event()
+    stale = [(ml.MAV_RESULT_FAILED, 40, 1), (ml.MAV_RESULT_ACCEPTED, 100, 1)]
+    peer = threading.Thread(target=_scripted_companion, args=(port, stale + [(ml.MAV_RESULT_ACCEPTED, 0, 2)], stop))
+    peer.start()
+    try:
+        async with gcs(port) as g:
+            res = await trigger_survey(g, 2.0, 0, 0, wait=False, target=(1, 191), retries=10, ack_timeout_s=0.5)
+    finally:
+        stop.set()
+        peer.join()
+    assert res.first == ml.MAV_RESULT_ACCEPTED and res.survey_id == 2, res.log

@@ -30,7 +30,7 @@ from sitl_tests.mqtt_rig import BASE, FAST, V, mqtt_rig, watching
 from sitl_tests.netutil import free_udp_port
 
 pytestmark = [
-    pytest.mark.sitl, pytest.mark.mqtt, pytest.mark.timeout(60),
+    pytest.mark.sitl, pytest.mark.mqtt, pytest.mark.timeout(150),  # a loaded CI machine: surveys of 5 s take 50
     pytest.mark.skipif(mosquitto_binary() is None,
                        reason="mosquitto broker not installed (apt-get install mosquitto; scripts/setup --test)"),
 ]
@@ -60,7 +60,7 @@ async def test_command_survey_status_sequence_result(tmp_path, broker):
                 first = await w.wait(f"{BASE}/status", lambda d: d["state"] == "CAPTURING", t0, 5)
                 reply = (await w.wait(f"{BASE}/cmd/reply", since=t0)).json
                 assert reply["accepted"] and reply["survey_id"] == 1 and reply["request_id"] == "gs-1"
-                res = await w.wait(f"{BASE}/result", since=t0, timeout_s=40)
+                res = await w.wait(f"{BASE}/result", since=t0, timeout_s=100)
                 await w.wait(f"{BASE}/status", lambda d: d["state"] == "DONE", t0, 5)
                 narrated = []
                 while (m := await texts.get(0.2)) is not None:
@@ -209,7 +209,7 @@ async def test_broker_restart_mid_survey(tmp_path, broker):
         t_up = time.monotonic()
         assert await wait_until(lambda: rig.bridge.connected, 10), list(rig.bridge.events)
         t_reconnected = time.monotonic()
-        res = (await w.wait(f"{BASE}/result", since=t0, timeout_s=40)).json
+        res = (await w.wait(f"{BASE}/result", since=t0, timeout_s=100)).json
         assert res["ok"] and res["survey_id"] == 1 and res["upload"]["verified"], res
         st = await w.wait(f"{BASE}/status", lambda d: d["state"] == "DONE", t0, 5)
         assert st.json["survey_id"] == 1
@@ -283,9 +283,11 @@ async def test_mavlink_triggered_survey_visible_on_mqtt(tmp_path, broker):
         t1 = await w.publish(f"{BASE}/cmd/survey", b'{"duration_s": 3}')
         rep = (await w.wait(f"{BASE}/cmd/reply", since=t1, timeout_s=5)).json
         assert not rep["accepted"] and rep["error"] == "busy with survey 1"
-        res = (await w.wait(f"{BASE}/result", since=t0, timeout_s=40)).json
+        res = (await w.wait(f"{BASE}/result", since=t0, timeout_s=100)).json
         assert res["ok"] and res["origin"] == "mavlink" and res["upload"] is None  # param7 = 0: plan only
         assert res["mission"]["items"] > 0 and res["selected_zone"] == 0
+        # status and result are separate topics: DONE may arrive just after the result
+        await w.wait(f"{BASE}/status", lambda d: d["state"] == "DONE", t0, 5)
         assert w.states(t0) == ["CAPTURING", "PROCESSING", "PLANNING", "DONE"]
         assert rig.peer.mission_uploads == 0
 

@@ -31,18 +31,22 @@ def test_zone_score_formula():
     assert zone_score(np.array([1.0, 0.6]), np.array([0.0, 10.0]), cfg) == pytest.approx([1.0, 0.45])
 
 
-def test_disk_kernel_shape():
-    k = disk_kernel(1.0, 1.0)
-    assert k.tolist() == [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
-    assert disk_kernel(0.6, 0.25).shape == (5, 5) and disk_kernel(0.6, 0.25).sum() == 21
+def test_disk_kernel_holds_every_cell_the_disk_overlaps():
+    # 1 m disk on 1 m cells: the diagonal neighbours' near corners are 0.71 m away, the next ring 1.5 m.
+    assert disk_kernel(1.0, 1.0).tolist() == [[1, 1, 1], [1, 1, 1], [1, 1, 1]]
+    assert disk_kernel(0.4, 1.0).tolist() == [[1]]
+    # 0.6 m on 0.2 m cells: ring 3 is 0.5 m off (in) but its corner cell 0.71 m (out).
+    k = disk_kernel(0.6, 0.2)
+    assert k.shape == (7, 7) and k.sum() == 45 and k[0, 0] == 0 and k[0, 1] == 1
 
 
 def test_ranking_matches_hand_computation():
-    # 9x9 cells of 1 m, T = 0.7 except one 1.0 cell at (row 4, col 6); footprint = plus of 5 cells.
+    # 9x9 cells of 1 m, T = 0.7 except one 1.0 cell at (row 4, col 6); a 0.5 m footprint overlaps
+    # a plus of 5 cells (the diagonal neighbours' near corners are 0.71 m off).
     T = np.full((9, 9), 0.7)
     T[4, 6] = 1.0
     tmap = make_map(T, res=1.0)
-    cfg = ZoneConfig(footprint_radius_m=1.0, T_th=0.6, lam=0.3, r_max_m=10.0, top_k=1, separation_m=0.0,
+    cfg = ZoneConfig(footprint_radius_m=0.5, T_th=0.6, lam=0.3, r_max_m=10.0, top_k=1, separation_m=0.0,
                      ugv_half_width_m=0.3, entrance_approach_m=1.0)
     target = np.array([4.5, 4.5, 0.0])  # centre of cell (4, 4)
     c = zone_candidates(tmap, target[:2], cfg)
