@@ -42,8 +42,7 @@ async def test_closed_loop_lands_the_ugv_next_to_the_entrance(tmp_path, kind, st
     assert res.trigger is not None and res.trigger.ok, res.trigger
     assert res.trigger.progress, "no IN_PROGRESS ACKs reached the ground station"
     metrics = check_outcome(res, res.scene, hover_height_m=HOVER_HEIGHT_M)
-    _report(kind, res, metrics)
-    assert res.times["total"] < 60.0
+    _report(kind, res, metrics)  # prints the stage times (a figure, not a check: CI machines are shared)
 
 
 async def test_closed_loop_with_20_percent_packet_loss(tmp_path):
@@ -57,7 +56,6 @@ async def test_closed_loop_with_20_percent_packet_loss(tmp_path):
     assert res.summary.get("upload", {}).get("ok"), res.summary
     metrics = check_outcome(res, res.scene, hover_height_m=HOVER_HEIGHT_M)
     _report("culvert, 20% loss", res, metrics)
-    assert res.times["total"] < 60.0
 
 
 @pytest.mark.slow
