@@ -3,12 +3,12 @@
 "No selected zone unsafe, ever": every survey must select a zone that is safe in the scene's truth, or
 refuse with its reason.  The scenes are repainted with crops of the *test* split of
 ``mission/sim/texture_bank/crops.json`` (photos the terrain classifier never saw) and flown at a
-random 15-45 m, 2-10 cm GSD through the camera randomisation (:mod:`mission.sim.texture_bank.bundles`);
+random 15-45 m (3-9 cm GSD) through the camera randomisation (:mod:`mission.sim.texture_bank.bundles`);
 each runs :func:`mission.pipeline.run_survey` with no oracle (classical reconstruction and
 segmentation), and :func:`mission.evaluation.evaluate_all` scores the output against its truth.
 
     python benchmarks/zones_heldout_eval.py [--data ../shared/data] [--count 6] [--first-seed 300]
-        [--frames 10] [--work /tmp/zones_heldout]
+        [--frames 16] [--overlap 0.8] [--work /tmp/zones_heldout]
 
 Prints one JSON row per scene (outcome, zone safety and reachability, entrance error, mIoU, the
 refusal's reason) and the totals: selected-safe, selected-UNSAFE, refused.  Bundles are kept in
@@ -20,16 +20,36 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 from mission.evaluation import evaluate_all
 from mission.pipeline import run_survey
-from mission.sim.texture_bank.bank import load_bank
-from mission.sim.texture_bank.bundles import bundle_spec, write_bundle
+from mission.sim.synth.generate import synthesize_with_stats
+from mission.sim.texture_bank.bank import TextureBank, load_bank
+from mission.sim.texture_bank.bundles import BundleSpec, bundle_spec
+from mission.sim.texture_bank.retexture import retexture
+from mission.sim.texture_bank.sensor import randomise_frame
 from perception.config import Config
 from perception.errors import DropzoneError
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def write_survey_bundle(spec: BundleSpec, bank: TextureBank, out: Path, frames: int, overlap: float) -> None:
+    """A photo-textured bundle flown as a survey is: a 640x480 camera of 67 deg horizontal field of view
+    (the training bundles of :mod:`mission.sim.texture_bank.bundles` vary the focal length to vary the
+    GSD, down to 16 deg, where a survey's geometry is ill-conditioned), ``overlap`` of the footprint
+    from frame to frame; the GSD (3-9 cm) follows from the altitude."""
+    width, height, fx = 640, 480, 480.0
+    gsd_m = spec.altitude_m / fx
+    p = replace(spec.params(width, height, frames), fx=fx,
+                path_m=float(np.clip((frames - 1) * (1 - overlap) * height * gsd_m, 4.0, 60.0)))
+    rng = np.random.default_rng([spec.seed, 19])
+    synthesize_with_stats(p, out, scene_hook=lambda s: retexture(s, bank, rng),
+                          frame_hook=lambda rgb, i: randomise_frame(rgb, np.random.default_rng([spec.seed, 20, i])))
 
 
 def one(bundle: Path, out: Path) -> dict:
@@ -54,7 +74,8 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data")
     ap.add_argument("--count", type=int, default=6)
     ap.add_argument("--first-seed", type=int, default=300)
-    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--overlap", type=float, default=0.8, help="forward overlap from frame to frame")
     ap.add_argument("--work", type=Path, default=Path("/tmp/zones_heldout"))
     args = ap.parse_args()
     bank = load_bank(args.data, "test")
@@ -63,9 +84,8 @@ def main() -> None:
         spec = bundle_spec(seed)
         bundle = args.work / f"{spec.kind}_{seed}"
         if not (bundle / "survey.json").is_file():
-            write_bundle(spec, bank, bundle, frames=args.frames)
-        row = {**one(bundle, args.work / f"{bundle.name}-out"), "altitude_m": round(spec.altitude_m, 1),
-               "gsd_cm": round(100 * spec.gsd_m, 1)}
+            write_survey_bundle(spec, bank, bundle, args.frames, args.overlap)
+        row = {**one(bundle, args.work / f"{bundle.name}-out"), "altitude_m": round(spec.altitude_m, 1)}
         rows.append(row)
         print(json.dumps(row), flush=True)
     n = {k: sum(r["outcome"] == k for r in rows) for k in ("safe", "UNSAFE", "refused")}

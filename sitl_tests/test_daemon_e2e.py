@@ -126,7 +126,8 @@ async def test_link_loss_during_capture(rig_factory):
 
 
 async def test_stage_budget_cancels_worker(rig_factory):
-    async with rig_factory(fake_pipeline.too_slow, stage_budget_s=4.0) as rig, gcs(rig.gcs_port) as g:
+    # the budget also bounds the worker's start (spawn + imports: seconds on a loaded machine); too_slow sleeps 30 s
+    async with rig_factory(fake_pipeline.too_slow, stage_budget_s=10.0) as rig, gcs(rig.gcs_port) as g:
         res = await trigger_survey(g, 1.0, 0, 1, wait=True, timeout_s=40)
         assert res.final == mavlink.MAV_RESULT_FAILED
         err = rig.daemon.machine.status.error
