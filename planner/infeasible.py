@@ -43,9 +43,7 @@ def precheck_target(pos_m: np.ndarray, vel_m_s: np.ndarray, hover_m: np.ndarray,
     if r_start > limits.geofence_radius_m:
         return LimitInfeasible("geofence", f"vehicle is {r_start:.1f} m from the origin, geofence radius "
                                f"{limits.geofence_radius_m:.1f} m")
-    v_h0 = float(np.hypot(*vel_m_s[:2]))
-    if v_h0 > limits.max_speed_h_m_s * (1 + 1e-6):
-        return LimitInfeasible("horizontal_speed", f"current speed {v_h0:.2f} m/s exceeds {limits.max_speed_h_m_s} m/s")
+    # A current speed above the limit is no refusal: the problem lets it brake back under it.
     d_h = float(np.hypot(*(hover_m[:2] - pos_m[:2])))
     need = d_h / horizon_s
     if need > limits.max_speed_h_m_s:

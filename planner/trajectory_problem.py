@@ -35,12 +35,21 @@ from perception.config import PlannerConfig
 from perception.errors import InputError
 from planner.dynamics import GRAVITY_M_S2, zoh
 
-__all__ = ["Limits", "SolverSettings", "SolveStats", "ProblemSolution", "TrajectoryProblem", "DIST_SMOOTH_M"]
+__all__ = ["Limits", "SolverSettings", "SolveStats", "ProblemSolution", "TrajectoryProblem", "DIST_SMOOTH_M",
+           "decaying_limit"]
 
 _INF = np.inf
 
 #: δ (m) smoothing the distance-to-go at the hover point, where ``||·||`` is not differentiable.
 DIST_SMOOTH_M = 1.0
+
+
+def decaying_limit(limit: float, now: float, brake_m_s2: float, t_s: np.ndarray) -> np.ndarray:
+    """Bound per knot time ``t_s`` on a speed that is ``now`` at t = 0: ``limit``, or — when the
+    vehicle is already faster (a survey flown at 8 m/s ends above a 6 m/s limit) — what braking at
+    ``brake_m_s2`` leaves of ``now`` until it is back under the limit.  Without this the first knots'
+    bound cannot be met from the current state and no trajectory exists."""
+    return np.maximum(limit, now - brake_m_s2 * np.asarray(t_s, dtype=np.float64))
 
 
 @dataclass(frozen=True)
@@ -226,6 +235,11 @@ class TrajectoryProblem:
         g = GRAVITY_M_S2
         lbx, ubx = np.full(self.nx, -_INF), np.full(self.nx, _INF)
         lbg, ubg = np.full(self.ng, -_INF), np.full(self.ng, _INF)
+        t_knots = self.dt_s * np.arange(1, N)
+        brake = 0.5 * g * limits.tan_tilt  # m/s², half what the tilt limit allows at hover thrust
+        speed_h_bound = decaying_limit(limits.max_speed_h_m_s, float(np.hypot(x0[3], x0[4])), brake, t_knots)
+        ascent_bound = decaying_limit(limits.max_ascent_m_s, float(x0[5]), brake, t_knots)
+        descent_bound = decaying_limit(limits.max_descent_m_s, float(-x0[5]), brake, t_knots)
         for j in range(K):
             for a in (lbx, ubx):
                 X, U = self._slot(a, j)
@@ -234,13 +248,14 @@ class TrajectoryProblem:
             Xl, Ul = self._slot(lbx, j)
             Xu, Uu = self._slot(ubx, j)
             Xl[1:N, 2] = floors[j, 1:N]
-            Xl[1:N, 5], Xu[1:N, 5] = -limits.max_descent_m_s, limits.max_ascent_m_s
+            Xl[1:N, 5], Xu[1:N, 5] = -descent_bound, ascent_bound
             Ul[:, :2], Uu[:, :2] = -limits.thrust_max_m_s2, limits.thrust_max_m_s2
             Ul[:, 2], Uu[:, 2] = limits.thrust_min_m_s2 - g, limits.thrust_max_m_s2 - g
             self._set(lbg, ubg, "dyn", j, 0.0, 0.0)
             self._set(lbg, ubg, "thrust_max", j, -_INF, limits.thrust_max_m_s2**2)
             self._set(lbg, ubg, "tilt", j, -_INF, 0.0)
-            self._set(lbg, ubg, "speed_h", j, -_INF, limits.max_speed_h_m_s**2)
+            r0, r1 = self._offsets[("speed_h", j)]
+            lbg[r0:r1], ubg[r0:r1] = -_INF, speed_h_bound**2
             self._set(lbg, ubg, "geofence", j, -_INF, limits.geofence_radius_m**2)
             if active[j] and mode == "minimax":
                 self._set(lbg, ubg, "cost", j, -_INF, 0.0)

@@ -192,6 +192,21 @@ def test_solver_failure_is_diagnosed_as_speed_limit(planner):
     assert exc.value.limit == "horizontal_speed" and "solver" in str(exc.value)
 
 
+def test_a_vehicle_faster_than_the_limit_brakes_back_under_it(planner):
+    # A survey flown at 8 m/s ends above the 6 m/s limit: planned, not refused; every knot's speed
+    # within what braking at half the tilt limit's acceleration leaves, under the limit once braked.
+    v0 = CFG.max_speed_h_m_s + 2.0
+    zone = _zone(0, [30.0, 10.0, 0.0])
+    plan = planner.plan_single(START, np.array([v0, 0.0, 0.0]), zone, 0.0)
+    tr = plan.branches[0]
+    speed = np.hypot(tr.vel[1:CFG.N, 0], tr.vel[1:CFG.N, 1])
+    brake = 0.5 * G * np.tan(np.radians(CFG.max_tilt_deg))
+    bound = np.maximum(CFG.max_speed_h_m_s, v0 - brake * tr.t[1:CFG.N])
+    assert np.all(speed <= bound + 1e-5), (speed, bound)
+    assert np.all(speed[bound <= CFG.max_speed_h_m_s] <= CFG.max_speed_h_m_s + 1e-5)
+    np.testing.assert_allclose(tr.pos[-1], zone.xyz + [0, 0, CFG.hover_height_m], atol=1e-6)
+
+
 def test_infeasible_zone_is_dropped_and_others_planned(planner):
     zones = [_zone(0, [CFG.geofence_radius_m + 5.0, 0.0, 0.0]), _zone(1, [40.0, 0.0, 0.0]), _zone(2, [42.0, 3.0, 0.0])]
     plan = planner.plan(START, np.zeros(3), zones, 0.0)

@@ -39,9 +39,10 @@ def test_failed_replan_keeps_last_branch_to_best_remaining_zone():
     zones = [_zone(0, [40.0, 5.0, 0.0]), _zone(1, [42.0, 9.0, 0.0])]
     first = rp.replan(START, np.zeros(3), zones)
     br1 = first.plan.branches[1]
-    # a state over the speed limit makes every new plan infeasible
-    res = rp.replan(br1.pos[3], np.array([9.0, 0.0, 0.0]), [zones[1]])
-    assert res.contingency == "kept_last" and "horizontal_speed" in res.reason
+    # 60 m/s cannot be braked within the horizon under the tilt limit: every new plan is infeasible
+    # (9 m/s over a 6 m/s limit is not: the problem brakes it back, see test_planner_ddto)
+    res = rp.replan(br1.pos[3], np.array([60.0, 0.0, 0.0]), [zones[1]])
+    assert res.contingency == "kept_last" and "infeasible" in res.reason
     np.testing.assert_allclose(res.trajectory.pos, br1.pos[3:])
     assert res.trajectory.t[0] == 0.0
 
