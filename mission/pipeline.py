@@ -27,6 +27,7 @@ from perception.config import ORACLES, Config, Oracle
 from perception.errors import DropzoneError, InputError, NoSafeZone, ScaleUnobservable
 from perception.groundtruth import read_depth, read_label, read_poses_csv, write_poses_csv
 from perception.maps_io import save_maps_npz
+from perception.segmentation.opening_views import OpeningView, views_from
 from perception.traversability import traversability_map
 from perception.types import Frame, MissionPlan, Reconstruction, SemanticCloud, TraversabilityMap
 from planner.zones import rank_zones
@@ -184,11 +185,11 @@ def _segment(run: _Run, recon: Reconstruction) -> SemanticCloud:
 
 def _targets(
     cloud: SemanticCloud, override: tuple[float, float, float] | None, hint: tuple[float, float, float] | None,
-    max_points: int,
+    max_points: int, views: Sequence[OpeningView] | None = None,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """The hidden entrance to plan for, best first: ``--target``, then the credible opening found
-    from appearance and geometry (perception/segmentation/openings.py), then the survey's
-    ``target_hint`` when none is credible; and every opening candidate with its evidence."""
+    from appearance and geometry in the cloud and the frames ``views`` (perception/segmentation/openings.py),
+    then the survey's ``target_hint`` when none is credible; and every opening candidate with its evidence."""
     from perception.segmentation.openings import best_opening, evidence_report
     from perception.segmentation.targets import targets_report
 
@@ -196,7 +197,7 @@ def _targets(
         return {"class": 10, "instance": -1, "xyz": [float(v) for v in xyz], "confidence": None, "method": method}
 
     targets = [point(override, "override")] if override is not None else []
-    found, judged = best_opening(cloud, max_points)
+    found, judged = best_opening(cloud, max_points, views=views)
     if found is not None:
         entry = targets_report([found.target])[0]
         targets.append({**entry, "confidence": found.confidence, "evidence": evidence_report(found)})
@@ -288,8 +289,9 @@ def _run_stages(
         cloud = _oracle_semantics(run, recon) if sem_oracle else _segment(run, recon)
         atomic.write_npz(out / "cloud.npz", xyz=cloud.xyz, class_id=cloud.class_id, instance_id=cloud.instance_id,
                          confidence=cloud.confidence)
+        views = views_from(recon, _LazyFrames(b, list(range(len(b.frames)))))
         run.report["targets"], run.report["opening_candidates"] = _targets(
-            cloud, target_xyz, b.meta.target_hint, config.segmentation.medoid_max_points)
+            cloud, target_xyz, b.meta.target_hint, config.segmentation.medoid_max_points, views)
     if stop_after == "segment":
         return None
 

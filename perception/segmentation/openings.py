@@ -14,27 +14,40 @@ each cluster is then judged on the metric cloud around it:
   (a slope of earth, not a building or a bush beside a shadow);
 * **vetoes**: an opening well above the local ground that is no face in a slope (a roof top, a
   vehicle's roof), or one with vehicle points close around it, is no entrance (vehicle points
-  never count as relief).
+  never count as relief).  A roof vent is never a target, however dark: the UGV is lowered to
+  the ground and cannot reach a roof, so only a mouth's face in a slope may lie above the ground;
+* **size**: an entrance's side is at least ``min_side_m`` (a handful of dark voxels is none).
 
-Confidence = appearance x (0.5 + 0.5 x geometric score); a cluster is credible when it has
-geometric evidence, passes the vetoes and reaches ``min_confidence``.  With none credible the
-caller refuses ("no target") unless the user gave one.
+With ``views`` (the registered frames, :mod:`~.opening_views`), the frames vote too: dark compact
+blobs sized by each frame's ground sample distance and seen at one place in at least two frames
+become candidates even where the classifier saw no opening, and every candidate is probed in
+every frame that sees it (darkness below its ring, grate periodicity).  ``consistency`` is the
+share of those frames that find it dark or barred; fewer than ``min_frames`` such frames (an
+opening seen in one frame only), or consistency below ``min_consistency``, is too weak.
+
+Appearance = 1 - (1 - classifier) (1 - image) (either may carry it, both raise it); confidence =
+appearance x (0.5 + 0.5 x geometric score) x consistency (1 without views).  A cluster is
+credible when it has geometric evidence, passes the vetoes and the frames' vote and reaches
+``min_confidence``.  With none credible the caller refuses ("no target") unless the user gave one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from perception.errors import InputError
+from perception.segmentation.opening_views import Blob, OpeningView, ViewParams, probe, view_blobs, views_from
 from perception.segmentation.targets import OPENING, Target, representative_point
 from perception.types import SemanticCloud
 
-__all__ = ["OpeningParams", "OpeningEvidence", "judge_openings", "best_opening", "evidence_report"]
+__all__ = ["OpeningParams", "OpeningEvidence", "OpeningView", "views_from", "judge_openings", "best_opening",
+           "evidence_report"]
 
 _VEHICLE = 9
 #: vegetation, structure, vehicle: what rises beside a shadow, not the sides of a void in the ground
@@ -57,7 +70,12 @@ class OpeningParams:
     max_above_ground_m: float = 1.2
     vehicle_radius_m: float = 2.0
     max_vehicle_share: float = 0.2
+    min_side_m: float = 0.4
+    min_frames: int = 2
+    min_consistency: float = 0.5
+    grate_min: float = 0.35
     min_confidence: float = 0.3
+    view: ViewParams = field(default_factory=ViewParams)
 
     def __post_init__(self) -> None:
         if not (0 < self.ring_m[0] < self.ring_m[1] <= self.ground_radius_m):
@@ -81,6 +99,10 @@ class OpeningEvidence:
     vehicle_share: float
     confidence: float
     verdict: str
+    side_m: float = 0.0
+    frames_dark: int = 0
+    frames_seen: int = 0
+    image: float = 0.0
 
     @property
     def credible(self) -> bool:
@@ -97,49 +119,107 @@ def _clusters(cloud: SemanticCloud, p: OpeningParams) -> list[np.ndarray]:
     return [sel[comp == k] for k in np.flatnonzero(np.bincount(comp) >= p.min_points)]
 
 
-def _judge(cloud: SemanticCloud, members: np.ndarray, tree: cKDTree, max_points: int, p: OpeningParams
-           ) -> OpeningEvidence:
+@dataclass(frozen=True)
+class _Candidate:
+    """Cloud indices of the candidate's own points, its centre (3,) or None (the medoid), its
+    radius (m) and the frames whose blobs put it there."""
+
+    members: np.ndarray
+    centre: np.ndarray | None
+    radius_m: float
+    blob_frames: frozenset[int]
+    blob_contrast: float
+
+
+def _side_m(xy: np.ndarray) -> float:
+    """Side (m) of the square with the area of the points' convex hull (0 for fewer than 3)."""
+    if len(xy) < 3:
+        return 0.0
+    try:
+        return float(ConvexHull(xy).volume ** 0.5)
+    except QhullError:  # collinear
+        return 0.0
+
+
+def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: OpeningParams) -> tuple[int, int, float]:
+    """Frames that find the candidate dark or barred, frames that see it, and the image appearance."""
+    seen, dark, scores = set(c.blob_frames), set(c.blob_frames), []
+    for v in views:
+        got = probe(v, xyz, c.radius_m, p.view)
+        if got is None:
+            continue
+        contrast, grate = got
+        seen.add(v.index)
+        scores.append(max(float(np.clip(contrast / 0.7, 0, 1)), grate))
+        if contrast >= p.view.dark_contrast or grate >= p.grate_min:
+            dark.add(v.index)
+    image = float(np.median(scores)) if scores else float(np.clip(c.blob_contrast / 0.7, 0, 1))
+    return len(dark), len(seen), image
+
+
+def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, p: OpeningParams,
+           views: Sequence[OpeningView] | None) -> OpeningEvidence:
+    members = c.members
     xyz = cloud.xyz[members]
-    rep, method = representative_point(xyz, max_points)
+    if c.centre is None:
+        rep, method = representative_point(xyz, max_points)
+        side = _side_m(xyz[:, :2])
+    else:
+        rep, method, side = c.centre, "views", 2.0 * c.radius_m
     if cloud.class_prob is not None:
         scores = cloud.class_prob[members].mean(axis=0)
-        appearance = float(scores[OPENING])
+        classified = float(scores[OPENING])
     else:
-        scores, appearance = None, float(cloud.confidence[members].mean())
+        scores = None
+        classified = float(np.mean(np.where(cloud.class_id[members] == OPENING, cloud.confidence[members], 0.0)))
     vals, cnt = np.unique(cloud.instance_id[members], return_counts=True)
+    dark, seen, image = _vote(views, c, rep, p) if views else (0, 0, 0.0)
+    appearance = 1.0 - (1.0 - classified) * (1.0 - image)
+    consistency = dark / seen if seen else (1.0 if not views else 0.0)
     target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
     z_open = float(np.median(xyz[:, 2]))
     near = np.asarray(tree.query_ball_point(rep[:2], p.ground_radius_m), dtype=np.int64)
-    near = near[cloud.class_id[near] != OPENING]
     d = np.linalg.norm(cloud.xyz[near, :2] - rep[:2], axis=1)
-    close = near[(d >= p.ring_m[0]) & (d <= p.vehicle_radius_m)]
+    own = cloud.class_id[near] == OPENING if c.centre is None else d <= c.radius_m
+    near, d = near[~own], d[~own]
+    inner = max(p.ring_m[0], c.radius_m + 0.25 if c.centre is not None else 0.0)
+    close = near[(d >= inner) & (d <= max(p.vehicle_radius_m, inner + 0.5))]
     vehicle = float(np.mean(cloud.class_id[close] == _VEHICLE)) if len(close) else 0.0
-    ring = near[(d >= p.ring_m[0]) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
+    ring = near[(d >= inner) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
+
+    def evidence(recess: float, relief: float, enclosure: float, face: float, above: float, conf: float,
+                 verdict: str) -> OpeningEvidence:
+        return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
+                               side, dark, seen, image)
+
     if len(ring) < 10:
-        return OpeningEvidence(target, appearance, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                               "too few points around it to judge")
+        return evidence(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "too few points around it to judge")
     zr = cloud.xyz[ring, 2]
     recess = float(np.median(zr) - z_open)
     relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
     enclosure = _enclosure(cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND), z_open - rep[2],
                            p.min_rise_m)
     face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
-    above = float(z_open - np.percentile(cloud.xyz[near, 2], 10))
+    above = float(z_open - np.percentile(cloud.xyz[near, 2], 10)) if len(near) else 0.0
     is_face = face >= p.min_face_m and enclosure >= p.min_slope_share
-    conf = appearance * (0.5 + 0.5 * max(enclosure, min(1.0, face / 1.5) if is_face else 0.0))
+    geometric = max(enclosure, min(1.0, face / 1.5) if is_face else 0.0)
+    conf = float(appearance * (0.5 + 0.5 * geometric) * consistency)
     if vehicle > p.max_vehicle_share:
         verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
     elif above > p.max_above_ground_m and not is_face:  # a mouth's face in a slope spans its height
         verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
+    elif side < p.min_side_m:
+        verdict = f"too small for an entrance (side {side:.2f} m < {p.min_side_m:.2f} m)"
     elif enclosure < p.min_enclosure and not is_face:
         verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                    f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
+    elif views and (dark < min(p.min_frames, len(views)) or consistency < p.min_consistency):
+        verdict = f"dark or barred in only {dark} of the {seen} frames that see it"
     elif conf < p.min_confidence:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
     else:
         verdict = "credible"
-    return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, float(conf),
-                           verdict)
+    return evidence(recess, relief, enclosure, face, above, conf, verdict)
 
 
 def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
@@ -158,22 +238,68 @@ def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_r
     return high / seen if seen else 0.0
 
 
-def judge_openings(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None
-                   ) -> list[OpeningEvidence]:
-    """Every opening cluster with its evidence, credible ones first, then by descending confidence."""
+def _view_candidates(tree: cKDTree, blobs: list[Blob], n_views: int, taken: np.ndarray, p: OpeningParams
+                     ) -> list[_Candidate]:
+    """Blobs of all frames joined within ``link_m`` of each other (plus their radius); a group
+    from at least ``min_frames`` frames, away from the classifier's clusters ``taken`` (K, 2),
+    is a candidate of its own."""
+    if not blobs:
+        return []
+    xy = np.array([b.xyz[:2] for b in blobs])
+    pairs = cKDTree(xy).query_pairs(max(2 * p.link_m, 1.0), output_type="ndarray")
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(blobs), len(blobs)))
+    _, comp = connected_components(g, directed=False)
+    out = []
+    for k in range(comp.max() + 1):
+        group = [blobs[i] for i in np.flatnonzero(comp == k)]
+        frames = frozenset(b.index for b in group)
+        if len(frames) < min(p.min_frames, n_views):
+            continue
+        centre = np.median(np.array([b.xyz for b in group]), axis=0)
+        radius = float(np.median([b.radius_m for b in group]))
+        if len(taken) and np.min(np.linalg.norm(taken - centre[:2], axis=1)) <= max(1.0, radius):
+            continue
+        members = np.asarray(tree.query_ball_point(centre[:2], max(radius, 0.3)), dtype=np.int64)
+        if len(members) < p.min_points:
+            continue
+        out.append(_Candidate(members, centre, radius, frames, float(np.mean([b.contrast for b in group]))))
+    return out
+
+
+def _attach_blobs(c: _Candidate, cloud: SemanticCloud, blobs: list[Blob]) -> _Candidate:
+    """A classifier cluster with the frames whose blobs lie on it and its radius from its hull."""
+    xy = cloud.xyz[c.members, :2]
+    radius = float(np.clip(0.5 * _side_m(xy), 0.3, 2.0))
+    mid = xy.mean(axis=0)
+    on = [b for b in blobs if np.linalg.norm(b.xyz[:2] - mid) <= max(1.0, radius + b.radius_m)]
+    return _Candidate(c.members, None, radius, frozenset(b.index for b in on),
+                      float(np.mean([b.contrast for b in on])) if on else 0.0)
+
+
+def judge_openings(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None,
+                   views: Sequence[OpeningView] | None = None) -> list[OpeningEvidence]:
+    """Every opening candidate with its evidence, credible ones first, then by descending confidence.
+
+    Candidates are the classifier's opening clusters and, with ``views``, groups of dark blobs
+    seen in several frames; without ``views`` the frames neither vote nor add candidates."""
     p = params or OpeningParams()
-    clusters = _clusters(cloud, p)
-    if not clusters:
+    views = list(views) if views else []
+    if len(cloud) == 0:
         return []
     tree = cKDTree(cloud.xyz[:, :2])
-    out = [_judge(cloud, m, tree, max_points, p) for m in clusters]
+    blobs = [b for v in views for b in view_blobs(v, p.view)] if views else []
+    cands = [_attach_blobs(_Candidate(m, None, 0.0, frozenset(), 0.0), cloud, blobs) for m in _clusters(cloud, p)]
+    if views:
+        taken = np.array([cloud.xyz[c.members, :2].mean(axis=0) for c in cands]).reshape(-1, 2)
+        cands += _view_candidates(tree, blobs, len(views), taken, p)
+    out = [_judge(cloud, c, tree, max_points, p, views) for c in cands]
     return sorted(out, key=lambda e: (not e.credible, -e.confidence))
 
 
-def best_opening(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None
-                 ) -> tuple[OpeningEvidence | None, list[OpeningEvidence]]:
+def best_opening(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None,
+                 views: Sequence[OpeningView] | None = None) -> tuple[OpeningEvidence | None, list[OpeningEvidence]]:
     """The most confident credible opening (None when there is none) and every candidate judged."""
-    judged = judge_openings(cloud, max_points, params)
+    judged = judge_openings(cloud, max_points, params, views)
     return (judged[0] if judged and judged[0].credible else None), judged
 
 
@@ -183,4 +309,6 @@ def evidence_report(e: OpeningEvidence) -> dict:
             "appearance": round(e.appearance, 3), "recess_m": round(e.recess_m, 3), "relief_m": round(e.relief_m, 3),
             "enclosure": round(e.enclosure, 3), "face_m": round(e.face_m, 3),
             "above_ground_m": round(e.above_ground_m, 3),
-            "vehicle_share": round(e.vehicle_share, 3), "confidence": round(e.confidence, 3), "verdict": e.verdict}
+            "vehicle_share": round(e.vehicle_share, 3), "side_m": round(e.side_m, 3), "image": round(e.image, 3),
+            "frames_dark": e.frames_dark, "frames_seen": e.frames_seen, "method": e.target.method,
+            "confidence": round(e.confidence, 3), "verdict": e.verdict}

@@ -1,0 +1,183 @@
+"""Image evidence of openings in each registered frame: dark compact blobs and grates, sized in metres.
+
+Seen from above, a hidden-space entrance is darker than the ground around it (a void gets little
+light) or barred (a grate: dark and bright bars at one period).  Every threshold is in metres on
+the ground and becomes pixels through the frame's own ground sample distance (depth / focal), so a
+culvert mouth at 60 m (a few pixels) is judged by the same rule as at 20 m.  The frame's metric
+depth places each pixel in the world, so evidence from several frames meets at one point:
+:mod:`~perception.segmentation.openings` asks each frame that sees a candidate whether it looks
+dark or barred there, and an opening seen in one frame only stays weak evidence.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from perception.errors import InputError
+from perception.types import Frame, Reconstruction
+
+__all__ = ["ViewParams", "OpeningView", "Blob", "views_from", "view_blobs", "probe"]
+
+
+@dataclass(frozen=True)
+class ViewParams:
+    """Metres on the ground unless named.  ``dark_contrast``: a pixel is dark this far below its
+    local background brightness (a Gaussian of ``background_m``); ``close_m`` joins a grate's bars
+    and a drain's tiles into one blob; a blob is an entrance candidate when its side lies in
+    [``min_size_m``, ``max_size_m``] and it fills ``min_fill`` of its bounding box (a shadow is long)."""
+
+    max_px: int = 320 * 240
+    min_conf: float = 0.5
+    background_m: float = 3.0
+    dark_contrast: float = 0.35
+    close_m: float = 0.3
+    min_size_m: float = 0.5
+    max_size_m: float = 4.0
+    min_fill: float = 0.3
+    ring_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (0 < self.min_size_m < self.max_size_m) or not 0 < self.dark_contrast < 1 or self.max_px < 64:
+            raise InputError(f"opening view params: invalid {self}")
+
+
+@dataclass(frozen=True)
+class OpeningView:
+    """One registered frame: ``image`` (h, w, 3) uint8 RGB at its depth map's resolution (or below);
+    ``xyz`` (h, w, 3) float32 world ENU metres of each pixel, NaN without confident depth; ``K``
+    (3, 3) in pixels of ``image``; ``T_wc`` (4, 4) camera-to-world; ``gsd_m`` metres per pixel."""
+
+    index: int
+    image: np.ndarray
+    xyz: np.ndarray
+    K: np.ndarray
+    T_wc: np.ndarray
+    gsd_m: float
+
+
+@dataclass(frozen=True)
+class Blob:
+    """A dark compact blob in frame ``index``: world centre ``xyz`` (3,), ``radius_m``, mean contrast."""
+
+    index: int
+    xyz: np.ndarray
+    radius_m: float
+    contrast: float
+
+
+def views_from(recon: Reconstruction, frames: Sequence[Frame], params: ViewParams | None = None) -> list[OpeningView]:
+    """One :class:`OpeningView` per registered, metric frame of ``recon`` found in ``frames``
+    (matched by index), at most ``max_px`` pixels each."""
+    p = params or ViewParams()
+    want = {int(i): k for k, i in enumerate(recon.frame_indices) if recon.registered[k]}
+    out = []
+    for f in frames:
+        k = want.get(int(f.index))
+        if k is None:
+            continue
+        depth, conf, K = recon.depth[k], recon.depth_conf[k], recon.K[k].astype(np.float64)
+        h, w = depth.shape
+        s = min(1.0, (p.max_px / float(h * w)) ** 0.5)
+        if s < 1.0:
+            w2, h2 = max(8, round(w * s)), max(8, round(h * s))
+            depth = cv2.resize(depth, (w2, h2), interpolation=cv2.INTER_NEAREST)
+            conf = cv2.resize(conf, (w2, h2), interpolation=cv2.INTER_NEAREST)
+            K = np.diag([w2 / w, h2 / h, 1.0]) @ K
+            h, w = h2, w2
+        image = cv2.resize(f.image, (w, h), interpolation=cv2.INTER_AREA)
+        ok = (depth > 0) & (conf >= p.min_conf) & np.isfinite(depth)
+        if ok.sum() < 16:
+            continue
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        d = np.where(ok, depth, np.nan).astype(np.float64)
+        cam = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], axis=-1)
+        T = recon.T_wc[k].astype(np.float64)
+        xyz = (cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        out.append(OpeningView(int(f.index), image, xyz, K, T, float(np.nanmedian(d) / K[0, 0])))
+    return out
+
+
+def _brightness(view: OpeningView, p: ViewParams) -> tuple[np.ndarray, np.ndarray]:
+    """Luminance (h, w) in [0, 1] and its contrast below the local background (positive = darker)."""
+    lum = view.image.astype(np.float32).mean(axis=2) / 255.0
+    bg = cv2.GaussianBlur(lum, (0, 0), max(1.0, p.background_m / view.gsd_m))
+    return lum, 1.0 - lum / np.maximum(bg, 0.02)
+
+
+def view_blobs(view: OpeningView, params: ViewParams | None = None) -> list[Blob]:
+    """Dark compact blobs of ``view`` sized like an entrance (``min_size_m``..``max_size_m``)."""
+    p = params or ViewParams()
+    lum, contrast = _brightness(view, p)
+    dark = (contrast >= p.dark_contrast).astype(np.uint8)
+    r = int(round(p.close_m / view.gsd_m / 2))
+    if r >= 1:
+        dark = cv2.morphologyEx(dark, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    out = []
+    lo, hi = p.min_size_m / view.gsd_m, p.max_size_m / view.gsd_m
+    for k in range(1, n):
+        x, y, w, h, area = (int(v) for v in stats[k])
+        side = area ** 0.5
+        if not (lo * 0.7 <= side and max(w, h) <= hi) or area < p.min_fill * w * h:
+            continue
+        m = lab[y:y + h, x:x + w] == k
+        pts = view.xyz[y:y + h, x:x + w][m]
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if len(pts) < max(3, 0.3 * area):
+            continue
+        out.append(Blob(view.index, np.median(pts, axis=0).astype(np.float64), 0.5 * side * view.gsd_m,
+                        float(contrast[y:y + h, x:x + w][m].mean())))
+    return out
+
+
+def _grate_score(patch: np.ndarray) -> float:
+    """Share of the non-DC spectral power of ``patch`` (h, w) in its strongest frequency pair, above
+    what a random texture of that size puts there: ~0 for texture, towards 1 for parallel bars."""
+    h, w = patch.shape
+    if min(h, w) < 8:
+        return 0.0
+    win = np.outer(np.hanning(h), np.hanning(w))
+    spec = np.abs(np.fft.fft2((patch - patch.mean()) * win)) ** 2
+    fy, fx = np.meshgrid(np.fft.fftfreq(h), np.fft.fftfreq(w), indexing="ij")
+    f = np.hypot(fy, fx)
+    band = (f >= 3.0 / min(h, w)) & (f <= 0.45)  # at least 3 bars across the patch, below Nyquist
+    total = spec[band].sum()
+    if total <= 0:
+        return 0.0
+    peak = 2.0 * spec[band].max() / total  # a real pattern's peak and its mirror
+    chance = 8.0 / band.sum()
+    return float(np.clip((peak - chance) / (1.0 - chance), 0.0, 1.0))
+
+
+def probe(view: OpeningView, xyz: np.ndarray, radius_m: float, params: ViewParams | None = None
+          ) -> tuple[float, float] | None:
+    """Contrast (the footprint's 30th brightness percentile below its ring's median, 1 = black) and
+    grate score of a disk of ``radius_m`` at world ``xyz`` (3,) in ``view``; None when the frame
+    does not see the disk whole (its ring may be cut by the frame's edge)."""
+    p = params or ViewParams()
+    R, t = view.T_wc[:3, :3], view.T_wc[:3, 3]
+    cam = R.T @ (np.asarray(xyz, np.float64) - t)
+    if cam[2] <= 0:
+        return None
+    u, v = view.K[0, 0] * cam[0] / cam[2] + view.K[0, 2], view.K[1, 1] * cam[1] / cam[2] + view.K[1, 2]
+    r_px = max(1.0, radius_m * view.K[0, 0] / cam[2])
+    out_px = r_px + max(2.0, p.ring_m * view.K[0, 0] / cam[2])
+    h, w = view.image.shape[:2]
+    if not (r_px <= u < w - r_px and r_px <= v < h - r_px):
+        return None
+    x0, x1 = max(0, int(u - out_px)), min(w, int(u + out_px) + 1)
+    y0, y1 = max(0, int(v - out_px)), min(h, int(v + out_px) + 1)
+    lum = view.image[y0:y1, x0:x1].astype(np.float32).mean(axis=2) / 255.0
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    d = np.hypot(xx - u, yy - v)
+    inner, ring = lum[d <= r_px], lum[(d > r_px + 1) & (d <= out_px)]
+    if len(inner) == 0 or len(ring) < 4:
+        return None
+    contrast = 1.0 - float(np.percentile(inner, 30)) / max(float(np.median(ring)), 0.02)
+    s = int(np.ceil(r_px))
+    core = view.image[int(v) - s:int(v) + s + 1, int(u) - s:int(u) + s + 1].astype(np.float32).mean(axis=2)
+    return contrast, _grate_score(core)
