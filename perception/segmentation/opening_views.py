@@ -39,6 +39,7 @@ class ViewParams:
     max_size_m: float = 4.0
     min_fill: float = 0.3
     ring_m: float = 1.0
+    core_m: float = 0.6
 
     def __post_init__(self) -> None:
         if not (0 < self.min_size_m < self.max_size_m) or not 0 < self.dark_contrast < 1 or self.max_px < 64:
@@ -156,15 +157,16 @@ def _grate_score(patch: np.ndarray) -> float:
 def probe(view: OpeningView, xyz: np.ndarray, radius_m: float, params: ViewParams | None = None
           ) -> tuple[float, float] | None:
     """Contrast (the footprint's 30th brightness percentile below its ring's median, 1 = black) and
-    grate score of a disk of ``radius_m`` at world ``xyz`` (3,) in ``view``; None when the frame
-    does not see the disk whole (its ring may be cut by the frame's edge)."""
+    grate score of a disk of ``radius_m`` (at most ``core_m``: a large mouth is judged on its core)
+    at world ``xyz`` (3,) in ``view``; None when the frame does not see the disk whole (its ring
+    may be cut by the frame's edge)."""
     p = params or ViewParams()
     R, t = view.T_wc[:3, :3], view.T_wc[:3, 3]
     cam = R.T @ (np.asarray(xyz, np.float64) - t)
     if cam[2] <= 0:
         return None
     u, v = view.K[0, 0] * cam[0] / cam[2] + view.K[0, 2], view.K[1, 1] * cam[1] / cam[2] + view.K[1, 2]
-    r_px = max(1.0, radius_m * view.K[0, 0] / cam[2])
+    r_px = max(1.0, min(radius_m, p.core_m) * view.K[0, 0] / cam[2])
     out_px = r_px + max(2.0, p.ring_m * view.K[0, 0] / cam[2])
     h, w = view.image.shape[:2]
     if not (r_px <= u < w - r_px and r_px <= v < h - r_px):

@@ -66,11 +66,13 @@ class OpeningParams:
     min_rise_m: float = 0.25
     min_enclosure: float = 0.6
     min_face_m: float = 0.8
+    max_face_m: float = 2.5
     min_slope_share: float = 0.25
     max_above_ground_m: float = 1.2
     vehicle_radius_m: float = 2.0
     max_vehicle_share: float = 0.2
     min_side_m: float = 0.4
+    min_pixels: float = 4.0
     min_frames: int = 2
     min_consistency: float = 0.5
     grate_min: float = 0.35
@@ -201,15 +203,17 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
                            p.min_rise_m)
     face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
     above = float(z_open - np.percentile(cloud.xyz[near, 2], 10)) if len(near) else 0.0
-    is_face = face >= p.min_face_m and enclosure >= p.min_slope_share
+    is_face = p.min_face_m <= face <= p.max_face_m and enclosure >= p.min_slope_share
     geometric = max(enclosure, min(1.0, face / 1.5) if is_face else 0.0)
     conf = float(appearance * (0.5 + 0.5 * geometric) * consistency)
+    # the frames must resolve it: a dark spot under min_pixels across is texture or noise
+    min_side = max(p.min_side_m, p.min_pixels * float(np.median([v.gsd_m for v in views]))) if views else p.min_side_m
     if vehicle > p.max_vehicle_share:
         verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
     elif above > p.max_above_ground_m and not is_face:  # a mouth's face in a slope spans its height
         verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
-    elif side < p.min_side_m:
-        verdict = f"too small for an entrance (side {side:.2f} m < {p.min_side_m:.2f} m)"
+    elif side < min_side:
+        verdict = f"too small for an entrance (side {side:.2f} m < {min_side:.2f} m)"
     elif enclosure < p.min_enclosure and not is_face:
         verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                    f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
@@ -223,19 +227,22 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
 
 
 def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
-               sectors: int = 8) -> float:
-    """Share of the azimuth sectors (with points) of ``rel`` (N, 3), positions relative to the
-    opening, whose median height rises ``min_rise_m`` above the opening's height ``z_open_rel``
-    and whose points are mostly ground (``not_ground`` (N,) marks the others)."""
+               sectors: int = 8, min_sectors: int = 4) -> float:
+    """Share of the ground sectors of ``rel`` (N, 3), positions relative to the opening, split in
+    ``sectors`` azimuths, whose median height rises ``min_rise_m`` above the opening's height
+    ``z_open_rel``.  A sector that is mostly not ground (``not_ground`` (N,): a wall, a bush, a
+    vehicle) neither encloses nor counts, so a vent beside a wall is judged on its open sides and
+    a shadow at a wall's foot on the flat ground before it; fewer than ``min_sectors`` ground
+    sectors (a ring seen in part) give 0."""
     k = np.floor((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
     high, seen = 0, 0
     for s in range(sectors):
-        z = rel[k == s, 2]
-        if len(z) < 3:
+        sel = k == s
+        if sel.sum() < 3 or not_ground[sel].mean() >= 0.5:
             continue
         seen += 1
-        high += int(np.median(z) - z_open_rel >= min_rise_m and not_ground[k == s].mean() < 0.5)
-    return high / seen if seen else 0.0
+        high += int(np.median(rel[sel, 2]) - z_open_rel >= min_rise_m)
+    return high / seen if seen >= min_sectors else 0.0
 
 
 def _view_candidates(tree: cKDTree, blobs: list[Blob], n_views: int, taken: np.ndarray, p: OpeningParams
