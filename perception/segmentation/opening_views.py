@@ -155,11 +155,12 @@ def _grate_score(patch: np.ndarray) -> float:
 
 
 def probe(view: OpeningView, xyz: np.ndarray, radius_m: float, params: ViewParams | None = None
-          ) -> tuple[float, float] | None:
+          ) -> tuple[float, float, float] | None:
     """Contrast (the footprint's 30th brightness percentile below its ring's median, 1 = black) and
     grate score of a disk of ``radius_m`` (at most ``core_m``: a large mouth is judged on its core)
-    at world ``xyz`` (3,) in ``view``; None when the frame does not see the disk whole (its ring
-    may be cut by the frame's edge)."""
+    at world ``xyz`` (3,) in ``view``, and the recess (m) this frame's depth sees there (the ring's
+    median height above the core's 25th percentile; NaN without depth); None when the frame does
+    not see the disk whole (its ring may be cut by the frame's edge)."""
     p = params or ViewParams()
     R, t = view.T_wc[:3, :3], view.T_wc[:3, 3]
     cam = R.T @ (np.asarray(xyz, np.float64) - t)
@@ -176,10 +177,14 @@ def probe(view: OpeningView, xyz: np.ndarray, radius_m: float, params: ViewParam
     lum = view.image[y0:y1, x0:x1].astype(np.float32).mean(axis=2) / 255.0
     yy, xx = np.mgrid[y0:y1, x0:x1]
     d = np.hypot(xx - u, yy - v)
-    inner, ring = lum[d <= r_px], lum[(d > r_px + 1) & (d <= out_px)]
+    core_m, ring_m = d <= r_px, (d > r_px + 1) & (d <= out_px)
+    inner, ring = lum[core_m], lum[ring_m]
     if len(inner) == 0 or len(ring) < 4:
         return None
     contrast = 1.0 - float(np.percentile(inner, 30)) / max(float(np.median(ring)), 0.02)
+    z = view.xyz[y0:y1, x0:x1, 2]
+    zc, zr = z[core_m & np.isfinite(z)], z[ring_m & np.isfinite(z)]
+    recess = float(np.median(zr) - np.percentile(zc, 25)) if len(zc) and len(zr) >= 4 else float("nan")
     s = int(np.ceil(r_px))
     core = view.image[int(v) - s:int(v) + s + 1, int(u) - s:int(u) + s + 1].astype(np.float32).mean(axis=2)
-    return contrast, _grate_score(core)
+    return contrast, _grate_score(core), recess

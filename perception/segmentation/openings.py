@@ -143,17 +143,19 @@ def _side_m(xy: np.ndarray) -> float:
         return 0.0
 
 
-def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: OpeningParams) -> tuple[int, int, float]:
-    """Frames that find the candidate dark or barred, frames that see it, and the image appearance."""
+def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, classified: float, p: OpeningParams
+          ) -> tuple[int, int, float]:
+    """Frames that find the candidate dark or barred (or, where the classifier calls it an
+    opening, recessed in their own depth), frames that see it, and the image appearance."""
     seen, dark, scores = set(c.blob_frames), set(c.blob_frames), []
     for v in views:
         got = probe(v, xyz, c.radius_m, p.view)
         if got is None:
             continue
-        contrast, grate = got
+        contrast, grate, recess = got
         seen.add(v.index)
         scores.append(max(float(np.clip(contrast / 0.7, 0, 1)), grate))
-        if contrast >= p.view.dark_contrast or grate >= p.grate_min:
+        if contrast >= p.view.dark_contrast or grate >= p.grate_min or (classified >= 0.5 and recess >= p.min_rise_m):
             dark.add(v.index)
     image = float(np.median(scores)) if scores else float(np.clip(c.blob_contrast / 0.7, 0, 1))
     return len(dark), len(seen), image
@@ -175,11 +177,13 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
         scores = None
         classified = float(np.mean(np.where(cloud.class_id[members] == OPENING, cloud.confidence[members], 0.0)))
     vals, cnt = np.unique(cloud.instance_id[members], return_counts=True)
-    dark, seen, image = _vote(views, c, rep, p) if views else (0, 0, 0.0)
+    dark, seen, image = _vote(views, c, rep, classified, p) if views else (0, 0, 0.0)
     appearance = 1.0 - (1.0 - classified) * (1.0 - image)
-    consistency = dark / seen if seen else (1.0 if not views else 0.0)
+    # share of the frames seeing it that agree; one agreeing frame is weak evidence: half weight
+    consistency = dark / seen * min(1.0, dark / p.min_frames) if seen else (1.0 if not views else 0.0)
     target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
-    z_open = float(np.median(xyz[:, 2]))
+    # a blob's disk also holds its rim: the void is its low part
+    z_open = float(np.median(xyz[:, 2]) if c.centre is None else np.percentile(xyz[:, 2], 25))
     near = np.asarray(tree.query_ball_point(rep[:2], p.ground_radius_m), dtype=np.int64)
     d = np.linalg.norm(cloud.xyz[near, :2] - rep[:2], axis=1)
     own = cloud.class_id[near] == OPENING if c.centre is None else d <= c.radius_m
@@ -203,7 +207,8 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
                            p.min_rise_m)
     face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
     above = float(z_open - np.percentile(cloud.xyz[near, 2], 10)) if len(near) else 0.0
-    is_face = p.min_face_m <= face <= p.max_face_m and enclosure >= p.min_slope_share
+    # a face needs the classifier too: a dark disk on any slope spans height
+    is_face = p.min_face_m <= face <= p.max_face_m and enclosure >= p.min_slope_share and classified >= 0.5
     geometric = max(enclosure, min(1.0, face / 1.5) if is_face else 0.0)
     conf = float(appearance * (0.5 + 0.5 * geometric) * consistency)
     # the frames must resolve it: a dark spot under min_pixels across is texture or noise
@@ -217,7 +222,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
     elif enclosure < p.min_enclosure and not is_face:
         verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                    f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
-    elif views and (dark < min(p.min_frames, len(views)) or consistency < p.min_consistency):
+    elif views and (dark == 0 or dark < p.min_consistency * seen):
         verdict = f"dark or barred in only {dark} of the {seen} frames that see it"
     elif conf < p.min_confidence:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
