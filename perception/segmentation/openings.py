@@ -65,6 +65,9 @@ class OpeningParams:
     ground_radius_m: float = 10.0
     min_rise_m: float = 0.25
     min_enclosure: float = 0.6
+    #: a candidate only the frames found (no classifier support) must be a shaft: enclosed all round
+    min_enclosure_views: float = 0.85
+    min_recess_views_m: float = 0.5
     min_face_m: float = 0.8
     max_face_m: float = 2.5
     min_slope_share: float = 0.25
@@ -217,11 +220,16 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
         verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
     elif above > p.max_above_ground_m and not is_face:  # a mouth's face in a slope spans its height
         verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
+    elif face > p.max_face_m:
+        verdict = f"its points span {face:.1f} m of height (a tree or a wall, not a void)"
     elif side < min_side:
         verdict = f"too small for an entrance (side {side:.2f} m < {min_side:.2f} m)"
     elif enclosure < p.min_enclosure and not is_face:
         verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                    f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
+    elif c.centre is not None and (enclosure < p.min_enclosure_views or recess < p.min_recess_views_m):
+        verdict = (f"seen only by the frames, and no shaft: enclosure {enclosure:.0%} < {p.min_enclosure_views:.0%} "
+                   f"or recess {recess:.2f} m < {p.min_recess_views_m:.2f} m")
     elif views and (dark == 0 or dark < p.min_consistency * seen):
         verdict = f"dark or barred in only {dark} of the {seen} frames that see it"
     elif conf < p.min_confidence:
@@ -250,31 +258,40 @@ def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_r
     return high / seen if seen >= min_sectors else 0.0
 
 
-def _view_candidates(tree: cKDTree, blobs: list[Blob], n_views: int, taken: np.ndarray, p: OpeningParams
-                     ) -> list[_Candidate]:
-    """Blobs of all frames joined within ``link_m`` of each other (plus their radius); a group
-    from at least ``min_frames`` frames, away from the classifier's clusters ``taken`` (K, 2),
-    is a candidate of its own."""
+def _view_candidates(tree: cKDTree, blobs: list[Blob], views: Sequence[OpeningView], taken: np.ndarray,
+                     p: OpeningParams) -> list[_Candidate]:
+    """Blobs of all frames joined within ``link_m`` of each other; a group away from the
+    classifier's clusters ``taken`` (K, 2) is a candidate of its own when at least
+    ``min_frames`` frames find it dark (its blobs' frames, then a probe of the others)."""
     if not blobs:
         return []
     xy = np.array([b.xyz[:2] for b in blobs])
     pairs = cKDTree(xy).query_pairs(max(2 * p.link_m, 1.0), output_type="ndarray")
     g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(blobs), len(blobs)))
     _, comp = connected_components(g, directed=False)
+    need = min(p.min_frames, len(views))
     out = []
     for k in range(comp.max() + 1):
         group = [blobs[i] for i in np.flatnonzero(comp == k)]
-        frames = frozenset(b.index for b in group)
-        if len(frames) < min(p.min_frames, n_views):
-            continue
         centre = np.median(np.array([b.xyz for b in group]), axis=0)
         radius = float(np.median([b.radius_m for b in group]))
         if len(taken) and np.min(np.linalg.norm(taken - centre[:2], axis=1)) <= max(1.0, radius):
             continue
+        frames = {b.index for b in group}
+        for v in views:
+            if len(frames) >= need:
+                break
+            if v.index not in frames:
+                got = probe(v, centre, radius, p.view)
+                if got is not None and (got[0] >= p.view.dark_contrast or got[1] >= p.grate_min):
+                    frames.add(v.index)
+        if len(frames) < need:
+            continue
         members = np.asarray(tree.query_ball_point(centre[:2], max(radius, 0.3)), dtype=np.int64)
         if len(members) < p.min_points:
             continue
-        out.append(_Candidate(members, centre, radius, frames, float(np.mean([b.contrast for b in group]))))
+        out.append(_Candidate(members, centre, radius, frozenset(b.index for b in group),
+                              float(np.mean([b.contrast for b in group]))))
     return out
 
 
@@ -303,7 +320,7 @@ def judge_openings(cloud: SemanticCloud, max_points: int, params: OpeningParams 
     cands = [_attach_blobs(_Candidate(m, None, 0.0, frozenset(), 0.0), cloud, blobs) for m in _clusters(cloud, p)]
     if views:
         taken = np.array([cloud.xyz[c.members, :2].mean(axis=0) for c in cands]).reshape(-1, 2)
-        cands += _view_candidates(tree, blobs, len(views), taken, p)
+        cands += _view_candidates(tree, blobs, views, taken, p)
     out = [_judge(cloud, c, tree, max_points, p, views) for c in cands]
     return sorted(out, key=lambda e: (not e.credible, -e.confidence))
 
