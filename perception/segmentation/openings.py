@@ -64,7 +64,7 @@ class OpeningParams:
     ring_m: tuple[float, float] = (0.75, 4.0)
     ground_radius_m: float = 10.0
     min_rise_m: float = 0.25
-    min_enclosure: float = 0.6
+    min_enclosure: float = 0.7
     #: a candidate only the frames found (no classifier support) must be a shaft: enclosed all round
     min_enclosure_views: float = 0.85
     min_recess_views_m: float = 0.5
@@ -146,20 +146,23 @@ def _side_m(xy: np.ndarray) -> float:
         return 0.0
 
 
-def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, classified: float, p: OpeningParams
-          ) -> tuple[int, int, float]:
-    """Frames that find the candidate dark or barred (or, where the classifier calls it an
-    opening, recessed in their own depth), frames that see it, and the image appearance."""
+def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: OpeningParams) -> tuple[int, int, float]:
+    """Frames that find the candidate dark or barred, frames that see it, and the image appearance.
+    A frame's probe overrules its blob (a blob may lie beside the candidate); a blob counts alone
+    where its frame sees the candidate only in part.  (A frame's own depth does not vote: on real
+    rocky shores recesses are everywhere.)"""
     seen, dark, scores = set(c.blob_frames), set(c.blob_frames), []
     for v in views:
         got = probe(v, xyz, c.radius_m, p.view)
         if got is None:
             continue
-        contrast, grate, recess = got
+        contrast, grate, _ = got
         seen.add(v.index)
         scores.append(max(float(np.clip(contrast / 0.7, 0, 1)), grate))
-        if contrast >= p.view.dark_contrast or grate >= p.grate_min or (classified >= 0.5 and recess >= p.min_rise_m):
+        if contrast >= p.view.dark_contrast or grate >= p.grate_min:
             dark.add(v.index)
+        else:
+            dark.discard(v.index)
     image = float(np.median(scores)) if scores else float(np.clip(c.blob_contrast / 0.7, 0, 1))
     return len(dark), len(seen), image
 
@@ -180,7 +183,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
         scores = None
         classified = float(np.mean(np.where(cloud.class_id[members] == OPENING, cloud.confidence[members], 0.0)))
     vals, cnt = np.unique(cloud.instance_id[members], return_counts=True)
-    dark, seen, image = _vote(views, c, rep, classified, p) if views else (0, 0, 0.0)
+    dark, seen, image = _vote(views, c, rep, p) if views else (0, 0, 0.0)
     appearance = 1.0 - (1.0 - classified) * (1.0 - image)
     # share of the frames seeing it that agree; one agreeing frame is weak evidence: half weight
     consistency = dark / seen * min(1.0, dark / p.min_frames) if seen else (1.0 if not views else 0.0)
@@ -232,6 +235,9 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
                    f"or recess {recess:.2f} m < {p.min_recess_views_m:.2f} m")
     elif views and (dark == 0 or dark < p.min_consistency * seen):
         verdict = f"dark or barred in only {dark} of the {seen} frames that see it"
+    elif views and dark < p.min_frames and enclosure < p.min_enclosure:
+        verdict = (f"dark in {dark} frame only: weak evidence, which needs a void enclosed on "
+                   f"{p.min_enclosure:.0%} of its sides, not a face (enclosure {enclosure:.0%})")
     elif conf < p.min_confidence:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
     else:

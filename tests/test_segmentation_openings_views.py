@@ -1,0 +1,194 @@
+"""Openings with the frames' vote: dark or barred blobs sized by the ground sample distance, seen
+from several frames; one frame is weak evidence; real photos with real relief give none."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from perception.segmentation.opening_views import ViewParams, probe, view_blobs, views_from
+from perception.segmentation.openings import best_opening, evidence_report
+from perception.types import Frame, Reconstruction, SemanticCloud
+
+GRASS, OPENING = 3, 10
+F_PX, W, H = 200.0, 160, 120
+
+
+def _height(x: np.ndarray, y: np.ndarray, shaft: tuple[float, float, float] | None) -> np.ndarray:
+    z = np.zeros_like(x)
+    if shaft is not None:
+        cx, cy, half = shaft
+        z[(np.abs(x - cx) <= half) & (np.abs(y - cy) <= half)] = -0.8
+    return z
+
+
+def _views(centres: list[tuple[float, float]], shaft: tuple[float, float, float] | None,
+           dark: tuple[float, float, float] | None, alt: float = 30.0, bars: bool = False):
+    """Nadir frames over flat textured grass at ``alt`` m (GSD alt / 200 m): ``shaft`` (x, y, half)
+    is 0.8 m deep; ``dark`` (x, y, half) is painted dark (or with bright bars when ``bars``)."""
+    rng = np.random.default_rng(5)
+    K = np.array([[F_PX, 0, (W - 1) / 2], [0, F_PX, (H - 1) / 2], [0, 0, 1]])
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    Ts, depths, frames = [], [], []
+    for i, (cx, cy) in enumerate(centres):
+        T = np.eye(4)
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # camera x east, y south, z down
+        T[:3, 3] = (cx, cy, alt)
+        x = cx + (u - K[0, 2]) / F_PX * alt
+        y = cy - (v - K[1, 2]) / F_PX * alt
+        depths.append((alt - _height(x, y, shaft)).astype(np.float32))
+        img = np.clip(rng.normal(120, 12, (H, W, 3)), 0, 255)
+        if dark is not None:
+            m = (np.abs(x - dark[0]) <= dark[2]) & (np.abs(y - dark[1]) <= dark[2])
+            if bars:
+                img[m] = np.where((np.floor((x[m] - dark[0]) / 0.3) % 2 == 0)[:, None], 230.0, 60.0)
+            else:
+                img[m] = 25.0
+        frames.append(Frame(i, 0.5 * i, img.astype(np.uint8)))
+        Ts.append(T)
+    n = len(centres)
+    recon = Reconstruction(np.stack(Ts), np.repeat(K[None], n, 0), np.stack(depths), np.ones((n, H, W), np.float32),
+                           np.arange(n), np.ones(n, bool), "test", metric=True)
+    return views_from(recon, frames)
+
+
+def _cloud(shaft: tuple[float, float, float] | None, labelled: bool) -> SemanticCloud:
+    g = np.arange(-12.0, 12.0, 0.1)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    z = _height(x, y, shaft)
+    cls = np.full(len(z), GRASS)
+    if labelled and shaft is not None:
+        cls[z < -0.5] = OPENING
+    prob = np.zeros((len(z), 11), np.float32)
+    prob[np.arange(len(z)), cls] = 1.0
+    prob[cls == OPENING, OPENING] = 0.8
+    return SemanticCloud(np.column_stack([x, y, z]), cls.astype(np.uint8), np.zeros(len(z), np.int32),
+                         np.ones(len(z), np.float32), prob)
+
+
+SHAFT = (1.0, -1.0, 0.6)
+
+
+def test_a_dark_shaft_the_classifier_missed_is_found_from_two_frames() -> None:
+    views = _views([(0.0, 0.0), (3.0, 0.0)], SHAFT, SHAFT)
+    found, judged = best_opening(_cloud(SHAFT, labelled=False), 5000, views=views)
+    assert found is not None, [e.verdict for e in judged]
+    assert found.target.method == "views" and found.frames_dark == 2
+    assert np.hypot(*(found.target.xyz[:2] - SHAFT[:2])) < 0.3
+    rep = evidence_report(found)
+    assert rep["frames_dark"] == 2 and 0 < rep["confidence"] <= 1 and rep["verdict"] == "credible"
+
+
+def test_one_frame_is_weak_evidence_half_the_confidence_of_two() -> None:
+    cloud = _cloud(SHAFT, labelled=True)
+    two, _ = best_opening(cloud, 5000, views=_views([(0.0, 0.0), (3.0, 0.0)], SHAFT, SHAFT))
+    one, _ = best_opening(cloud, 5000, views=_views([(0.0, 0.0)], SHAFT, SHAFT))
+    assert two is not None and one is not None
+    assert one.frames_dark == 1 and two.frames_dark == 2
+    assert one.confidence == pytest.approx(0.5 * two.confidence, rel=1e-6)
+    strict, judged = best_opening(cloud, 5000, views=_views([(0.0, 0.0)], SHAFT, SHAFT),
+                                  params=_params(min_confidence=0.9))
+    assert strict is None and "confidence" in judged[0].verdict
+
+
+def _params(**kw: float):
+    from perception.segmentation.openings import OpeningParams
+
+    return OpeningParams(**kw)  # type: ignore[arg-type]
+
+
+def test_frames_that_find_the_classifier_opening_bright_and_flat_veto_it() -> None:
+    cloud = _cloud(SHAFT, labelled=True)  # the cloud's shaft, but the frames see flat bright grass there
+    found, judged = best_opening(cloud, 5000, views=_views([(0.0, 0.0), (3.0, 0.0)], None, None))
+    assert found is None and "dark or barred in only 0 of the 2 frames" in judged[0].verdict
+
+
+def test_a_dark_patch_on_flat_ground_seen_by_every_frame_is_no_opening() -> None:
+    patch = (-2.0, 1.0, 0.6)
+    found, judged = best_opening(_cloud(None, labelled=False), 5000,
+                                 views=_views([(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)], None, patch))
+    assert found is None
+    near = [e for e in judged if np.hypot(*(e.target.xyz[:2] - patch[:2])) < 0.5]
+    assert near and "not a void" in near[0].verdict and near[0].frames_dark == 3
+
+
+def test_blob_sizes_scale_with_the_ground_sample_distance() -> None:
+    """A 1.2 m dark square is an entrance-sized blob at 20 m and at 60 m (6 cm and 30 cm per pixel);
+    a 0.2 m one is too small at both."""
+    for alt in (20.0, 60.0):
+        big = view_blobs(_views([(0.0, 0.0)], None, (1.0, 1.0, 0.6), alt=alt)[0])
+        assert len(big) == 1 and big[0].radius_m == pytest.approx(0.6, rel=0.35), alt
+        assert view_blobs(_views([(0.0, 0.0)], None, (1.0, 1.0, 0.1), alt=alt)[0]) == []
+
+
+def test_a_grate_scores_as_barred_and_plain_grass_does_not() -> None:
+    grate = (0.5, 0.5, 0.9)
+    barred = probe(_views([(0.0, 0.0)], None, grate, alt=10.0, bars=True)[0], np.array([0.5, 0.5, 0.0]), 0.9,
+                   ViewParams(core_m=0.9))
+    plain = probe(_views([(0.0, 0.0)], None, None, alt=10.0)[0], np.array([0.5, 0.5, 0.0]), 0.9,
+                  ViewParams(core_m=0.9))
+    assert barred is not None and plain is not None
+    assert barred[1] > 0.35 > plain[1]
+
+
+# --------------------------------------------------------------- a real-photo negative
+
+
+def _dsm_depth(T_wc: np.ndarray, K: np.ndarray, hw: tuple[int, int], dsm: dict) -> np.ndarray:
+    """Depth (h, w) of the photogrammetric DSM seen from ``T_wc`` (ray marching, 0.25 m steps; 0
+    where a ray meets no DSM cell)."""
+    h, w = hw
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1) @ T_wc[:3, :3].T
+    c = T_wc[:3, 3]
+    height, x0, y0, res = dsm["height"], float(dsm["x0"]), float(dsm["y0"]), float(dsm["res"])
+    depth = np.zeros((h, w), np.float32)
+    hit = np.zeros((h, w), bool)
+    for t in np.arange((c[2] - 11.0) / -rays[..., 2].mean(), (c[2] + 3.0) / -rays[..., 2].mean(), 0.25):
+        p = c + t * rays
+        j, i = np.floor((p[..., 0] - x0) / res).astype(int), np.floor((p[..., 1] - y0) / res).astype(int)
+        ok = (i >= 0) & (i < height.shape[0]) & (j >= 0) & (j < height.shape[1]) & ~hit
+        hz = np.full((h, w), np.nan)
+        hz[ok] = height[i[ok], j[ok]]
+        now = ok & np.isfinite(hz) & (p[..., 2] <= hz)
+        depth[now], hit = t, hit | now
+    return depth
+
+
+def test_brighton_beach_photos_with_their_real_relief_give_no_opening(shared_data: Path) -> None:
+    """Four real photos (no opening in them) at 320 x 180 with depth from the survey's DSM, through
+    the classical segmentation, lifting and both evidence sources: nothing credible."""
+    import cv2
+
+    from perception.bundle import read_bundle
+    from perception.config import SegmentationConfig
+    from perception.groundtruth import read_poses_csv
+    from perception.segmentation.lifting import lift_segmentation
+    from perception.segmentation.registry import segment
+
+    root = shared_data / "brighton_beach"
+    bundle = read_bundle(root)
+    cam = json.loads((root / "camera.json").read_text())
+    s = 320 / bundle.camera.width
+    K = np.array([[cam["fx_fit_to_dsm"] * s, 0, (320 - 1) / 2], [0, cam["fx_fit_to_dsm"] * s, (180 - 1) / 2],
+                  [0, 0, 1]])
+    idx, T = read_poses_csv(root / "groundtruth" / "poses.csv")
+    dsm = dict(np.load(root / "groundtruth" / "terrain.npz"))
+    picks = [12, 13, 14, 15]
+    frames = [Frame(i, float(i), cv2.resize(bundle.load_frame(i).image, (320, 180), interpolation=cv2.INTER_AREA))
+              for i in picks]
+    T_wc = np.stack([T[list(idx).index(i)] for i in picks])
+    depth = np.stack([_dsm_depth(t, K, (180, 320), dsm) for t in T_wc])
+    assert (depth > 0).mean() > 0.3
+    recon = Reconstruction(T_wc, np.repeat(K[None], 4, 0), depth, (depth > 0).astype(np.float32),
+                           np.array(picks), np.ones(4, bool), "dsm", metric=True)
+    cfg = SegmentationConfig()
+    seg = segment(frames, cfg, recon=recon)
+    cloud = lift_segmentation(recon, seg, cfg.voxel_m, min_conf=cfg.min_depth_conf).cloud
+    views = views_from(recon, frames)
+    found, judged = best_opening(cloud, cfg.medoid_max_points, views=views)
+    assert len(views) == 4 and judged, "the detector must have had candidates to reject"
+    assert found is None, evidence_report(found) if found else None
