@@ -50,7 +50,9 @@ class ViewParams:
 class OpeningView:
     """One registered frame: ``image`` (h, w, 3) uint8 RGB at its depth map's resolution (or below);
     ``xyz`` (h, w, 3) float32 world ENU metres of each pixel, NaN without confident depth; ``K``
-    (3, 3) in pixels of ``image``; ``T_wc`` (4, 4) camera-to-world; ``gsd_m`` metres per pixel."""
+    (3, 3) in pixels of ``image``; ``T_wc`` (4, 4) camera-to-world; ``gsd_m`` metres per pixel;
+    ``lum`` (h, w) float32 luminance in [0, 1] and ``background`` (h, w) its local mean (a
+    Gaussian of ``ViewParams.background_m``), against which darkness is measured."""
 
     index: int
     image: np.ndarray
@@ -58,6 +60,8 @@ class OpeningView:
     K: np.ndarray
     T_wc: np.ndarray
     gsd_m: float
+    lum: np.ndarray
+    background: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -98,21 +102,17 @@ def views_from(recon: Reconstruction, frames: Sequence[Frame], params: ViewParam
         cam = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], axis=-1)
         T = recon.T_wc[k].astype(np.float64)
         xyz = (cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-        out.append(OpeningView(int(f.index), image, xyz, K, T, float(np.nanmedian(d) / K[0, 0])))
+        gsd = float(np.nanmedian(d) / K[0, 0])
+        lum = image.astype(np.float32).mean(axis=2) / 255.0
+        bg = cv2.GaussianBlur(lum, (0, 0), max(1.0, p.background_m / gsd))
+        out.append(OpeningView(int(f.index), image, xyz, K, T, gsd, lum, bg))
     return out
-
-
-def _brightness(view: OpeningView, p: ViewParams) -> tuple[np.ndarray, np.ndarray]:
-    """Luminance (h, w) in [0, 1] and its contrast below the local background (positive = darker)."""
-    lum = view.image.astype(np.float32).mean(axis=2) / 255.0
-    bg = cv2.GaussianBlur(lum, (0, 0), max(1.0, p.background_m / view.gsd_m))
-    return lum, 1.0 - lum / np.maximum(bg, 0.02)
 
 
 def view_blobs(view: OpeningView, params: ViewParams | None = None) -> list[Blob]:
     """Dark compact blobs of ``view`` sized like an entrance (``min_size_m``..``max_size_m``)."""
     p = params or ViewParams()
-    lum, contrast = _brightness(view, p)
+    contrast = 1.0 - view.lum / np.maximum(view.background, 0.02)
     dark = (contrast >= p.dark_contrast).astype(np.uint8)
     r = int(round(p.close_m / view.gsd_m / 2))
     if r >= 1:
@@ -156,7 +156,7 @@ def _grate_score(patch: np.ndarray) -> float:
 
 def probe(view: OpeningView, xyz: np.ndarray, radius_m: float, params: ViewParams | None = None
           ) -> tuple[float, float, float] | None:
-    """Contrast (the footprint's 30th brightness percentile below its ring's median, 1 = black) and
+    """Contrast (the footprint's 30th brightness percentile below its local background, 1 = black) and
     grate score of a disk of ``radius_m`` (at most ``core_m``: a large mouth is judged on its core)
     at world ``xyz`` (3,) in ``view``, and the recess (m) this frame's depth sees there (the ring's
     median height above the core's 25th percentile; NaN without depth); None when the frame does
@@ -174,17 +174,17 @@ def probe(view: OpeningView, xyz: np.ndarray, radius_m: float, params: ViewParam
         return None
     x0, x1 = max(0, int(u - out_px)), min(w, int(u + out_px) + 1)
     y0, y1 = max(0, int(v - out_px)), min(h, int(v + out_px) + 1)
-    lum = view.image[y0:y1, x0:x1].astype(np.float32).mean(axis=2) / 255.0
+    lum = view.lum[y0:y1, x0:x1]
     yy, xx = np.mgrid[y0:y1, x0:x1]
     d = np.hypot(xx - u, yy - v)
     core_m, ring_m = d <= r_px, (d > r_px + 1) & (d <= out_px)
     inner, ring = lum[core_m], lum[ring_m]
     if len(inner) == 0 or len(ring) < 4:
         return None
-    contrast = 1.0 - float(np.percentile(inner, 30)) / max(float(np.median(ring)), 0.02)
+    contrast = 1.0 - float(np.percentile(inner, 30)) / max(float(np.median(view.background[y0:y1, x0:x1][core_m])), 0.02)
     z = view.xyz[y0:y1, x0:x1, 2]
     zc, zr = z[core_m & np.isfinite(z)], z[ring_m & np.isfinite(z)]
     recess = float(np.median(zr) - np.percentile(zc, 25)) if len(zc) and len(zr) >= 4 else float("nan")
     s = int(np.ceil(r_px))
-    core = view.image[int(v) - s:int(v) + s + 1, int(u) - s:int(u) + s + 1].astype(np.float32).mean(axis=2)
+    core = view.lum[max(0, int(v) - s):int(v) + s + 1, max(0, int(u) - s):int(u) + s + 1]
     return contrast, _grate_score(core), recess
