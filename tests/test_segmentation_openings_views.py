@@ -160,7 +160,8 @@ def _dsm_depth(T_wc: np.ndarray, K: np.ndarray, hw: tuple[int, int], dsm: dict) 
 
 def test_brighton_beach_photos_with_their_real_relief_give_no_opening(shared_data: Path) -> None:
     """Four real photos (no opening in them) at 320 x 180 with depth from the survey's DSM, through
-    the classical segmentation, lifting and both evidence sources: nothing credible."""
+    the classical segmentation, lifting and both evidence sources: candidates, none credible.
+    (The detector at 8c36a0a, without the frames' vote, finds one here at (85.6, -12.9).)"""
     import cv2
 
     from perception.bundle import read_bundle
