@@ -193,3 +193,37 @@ def test_brighton_beach_photos_with_their_real_relief_give_no_opening(shared_dat
     found, judged = best_opening(cloud, cfg.medoid_max_points, views=views)
     assert len(views) == 4 and judged, "the detector must have had candidates to reject"
     assert found is None, evidence_report(found) if found else None
+
+
+# --------------------------------------------------------------- the survey refuses without a target
+
+
+def test_a_survey_with_no_credible_opening_refuses_no_target_and_target_overrides(tmp_path: Path) -> None:
+    """A field bundle whose hatch is painted over (frames and labels) and whose survey carries no
+    target hint: ``run_survey`` refuses "no target"; with ``target_xyz`` it goes on to the zones."""
+    import cv2
+
+    from mission.pipeline import run_survey
+    from mission.sim.synth.generate import SynthParams, synthesize
+    from perception.errors import NoSafeZone
+
+    root = synthesize(SynthParams(scene="field", seed=2, frames=6, width=160, height=120), tmp_path / "b")
+    for lab_png in sorted((root / "groundtruth" / "labels").glob("*.png")):
+        lab = cv2.imread(str(lab_png), cv2.IMREAD_UNCHANGED)
+        frame_png = root / "frames" / lab_png.name
+        img = cv2.imread(str(frame_png))
+        hatch = cv2.dilate(np.isin(lab, (8, 10)).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        if hatch.any():
+            img[hatch] = np.median(img[~hatch], axis=0)
+            lab[hatch] = GRASS
+        cv2.imwrite(str(lab_png), lab)
+        cv2.imwrite(str(frame_png), img)
+    meta = json.loads((root / "survey.json").read_text())
+    meta["target_hint"] = None
+    (root / "survey.json").write_text(json.dumps(meta))
+    with pytest.raises(NoSafeZone, match="^no target"):
+        run_survey(root, tmp_path / "out", oracle="all")
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["targets"] == [] and report["error"]["message"].startswith("no target")
+    result = run_survey(root, tmp_path / "out2", oracle="all", target_xyz=(2.0, 1.0, 0.0), stop_after="zones")
+    assert result.report["targets"][0]["method"] == "override" and "zones" in result.report
