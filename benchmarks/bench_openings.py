@@ -155,6 +155,14 @@ def truth_xyz(bundle: Path) -> np.ndarray | None:
     return np.asarray(ent["xyz"] if isinstance(ent, dict) else ent, np.float64) if ent is not None else None
 
 
+def _cell(found, truth: np.ndarray | None) -> tuple[str, float | None, float | None]:  # type: ignore[no-untyped-def]
+    """Printed cell, horizontal error (m; None without truth) and confidence of a chosen opening."""
+    if found is None:
+        return "none", None, None
+    err = float(np.hypot(*(found.target.xyz[:2] - truth[:2]))) if truth is not None else None
+    return (f"{err:.2f} m" if err is not None else "FP"), err, found.confidence
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True, help="scratch folder (bundles and cached stages)")
@@ -173,8 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         runs.append((spec["name"], b, "geometry", not spec["erase"]))
     if a.real:
         runs.append(("brighton_beach", a.data / "brighton_beach", None, False))
-    rows, view_s, view_frames = [], 0.0, 0
-    print(f"{'scene':28s} {'baseline err/conf':>20s} {'ours err/conf':>20s}  ours credible/candidates")
+    rows, view_s, base_s, view_frames = [], 0.0, 0.0, 0
+    print(f"{'scene':28s} {'baseline err/conf':>20s} {'ours err/conf':>20s}  ours credible/candidates, cost")
     for name, bundle, oracle, has_opening in runs:
         got = run_to_segment(bundle, a.work, oracle)
         if "cloud" not in got:
@@ -184,24 +192,20 @@ def main(argv: list[str] | None = None) -> int:
         truth = truth_xyz(bundle) if has_opening else None
         from perception.bundle import read_bundle  # lazily: only scenes that reached segmentation
         frames = pipeline._LazyFrames(read_bundle(bundle), list(range(len(recon.frame_indices))))
+        t0 = time.perf_counter()
         b_found, _ = base.best_opening(cloud, 5000)
+        base_s += time.perf_counter() - t0
         t0 = time.perf_counter()
         views = openings.views_from(recon, frames)
         o_found, o_judged = openings.best_opening(cloud, 5000, views=views)
-        view_s += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        view_s += dt
         view_frames += len(views)
-
-        def cell(found) -> tuple[str, float | None, float | None]:  # type: ignore[no-untyped-def]
-            if found is None:
-                return "none", None, None
-            err = float(np.hypot(*(found.target.xyz[:2] - truth[:2]))) if truth is not None else None
-            return (f"{err:.2f} m" if err is not None else "FP"), err, found.confidence
-
-        bs, be, bc = cell(b_found)
-        os_, oe, oc = cell(o_found)
+        bs, be, bc = _cell(b_found, truth)
+        os_, oe, oc = _cell(o_found, truth)
         n_cred = sum(e.credible for e in o_judged)
         print(f"{name:28s} {bs:>10s} {bc if bc is not None else 0:8.2f}  {os_:>10s} {oc if oc is not None else 0:8.2f}"
-              f"  {n_cred}/{len(o_judged)}")
+              f"  {n_cred}/{len(o_judged)}  {1000 * dt / max(1, len(views)):.0f} ms/frame ({len(views)} frames)")
         rows.append({"scene": name, "has_opening": has_opening, "baseline": {"found": b_found is not None,
                      "err_m": be, "conf": bc}, "ours": {"found": o_found is not None, "err_m": oe, "conf": oc},
                      "ours_candidates": [openings.evidence_report(e) for e in o_judged[:5]]})
@@ -213,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{who:9s}: entrance within 1 m on {hit}/{len(pos)} scenes with one; "
               f"invented on {fp}/{len(neg)} scenes without")
     if view_frames:
-        print(f"ours: view evidence + judging {1000 * view_s / view_frames:.1f} ms per frame ({view_frames} frames)")
+        print(f"cost per frame over all {view_frames} frames: ours (views + judging) "
+              f"{1000 * view_s / view_frames:.1f} ms, baseline (the cloud alone) {1000 * base_s / view_frames:.1f} ms")
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1))
     return 0

@@ -181,7 +181,8 @@ def probe(view: OpeningView, xyz: np.ndarray, radius_m: float, params: ViewParam
     inner, ring = lum[core_m], lum[ring_m]
     if len(inner) == 0 or len(ring) < 4:
         return None
-    contrast = 1.0 - float(np.percentile(inner, 30)) / max(float(np.median(view.background[y0:y1, x0:x1][core_m])), 0.02)
+    bg = float(np.median(view.background[y0:y1, x0:x1][core_m]))
+    contrast = 1.0 - float(np.percentile(inner, 30)) / max(bg, 0.02)
     z = view.xyz[y0:y1, x0:x1, 2]
     zc, zr = z[core_m & np.isfinite(z)], z[ring_m & np.isfinite(z)]
     recess = float(np.median(zr) - np.percentile(zc, 25)) if len(zc) and len(zr) >= 4 else float("nan")
