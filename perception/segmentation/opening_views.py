@@ -155,12 +155,11 @@ def _grate_score(patch: np.ndarray) -> float:
 
 
 def probe(view: OpeningView, xyz: np.ndarray, radius_m: float, params: ViewParams | None = None
-          ) -> tuple[float, float, float] | None:
+          ) -> tuple[float, float] | None:
     """Contrast (the footprint's 30th brightness percentile below its local background, 1 = black) and
     grate score of a disk of ``radius_m`` (at most ``core_m``: a large mouth is judged on its core)
-    at world ``xyz`` (3,) in ``view``, and the recess (m) this frame's depth sees there (the ring's
-    median height above the core's 25th percentile; NaN without depth); None when the frame does
-    not see the disk whole (its ring may be cut by the frame's edge)."""
+    at world ``xyz`` (3,) in ``view``; None when the frame does not see the disk whole (its ring,
+    beyond ``ring_m``, may be cut by the frame's edge)."""
     p = params or ViewParams()
     R, t = view.T_wc[:3, :3], view.T_wc[:3, 3]
     cam = R.T @ (np.asarray(xyz, np.float64) - t)
@@ -177,15 +176,12 @@ def probe(view: OpeningView, xyz: np.ndarray, radius_m: float, params: ViewParam
     lum = view.lum[y0:y1, x0:x1]
     yy, xx = np.mgrid[y0:y1, x0:x1]
     d = np.hypot(xx - u, yy - v)
-    core_m, ring_m = d <= r_px, (d > r_px + 1) & (d <= out_px)
-    inner, ring = lum[core_m], lum[ring_m]
-    if len(inner) == 0 or len(ring) < 4:
+    core_m = d <= r_px
+    inner = lum[core_m]
+    if len(inner) == 0 or np.count_nonzero((d > r_px + 1) & (d <= out_px)) < 4:
         return None
     bg = float(np.median(view.background[y0:y1, x0:x1][core_m]))
     contrast = 1.0 - float(np.percentile(inner, 30)) / max(bg, 0.02)
-    z = view.xyz[y0:y1, x0:x1, 2]
-    zc, zr = z[core_m & np.isfinite(z)], z[ring_m & np.isfinite(z)]
-    recess = float(np.median(zr) - np.percentile(zc, 25)) if len(zc) and len(zr) >= 4 else float("nan")
     s = int(np.ceil(r_px))
     core = view.lum[max(0, int(v) - s):int(v) + s + 1, max(0, int(u) - s):int(u) + s + 1]
-    return contrast, _grate_score(core), recess
+    return contrast, _grate_score(core)

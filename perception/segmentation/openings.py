@@ -156,7 +156,7 @@ def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: Openi
         got = probe(v, xyz, c.radius_m, p.view)
         if got is None:
             continue
-        contrast, grate, _ = got
+        contrast, grate = got
         seen.add(v.index)
         scores.append(max(float(np.clip(contrast / 0.7, 0, 1)), grate))
         if contrast >= p.view.dark_contrast or grate >= p.grate_min:
@@ -169,6 +169,8 @@ def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: Openi
 
 def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, p: OpeningParams,
            views: Sequence[OpeningView] | None) -> OpeningEvidence:
+    """The evidence on one candidate: the cloud's geometry first, then (only where geometry allows
+    an entrance, which keeps the cost down) the frames' vote."""
     members = c.members
     xyz = cloud.xyz[members]
     if c.centre is None:
@@ -183,11 +185,6 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
         scores = None
         classified = float(np.mean(np.where(cloud.class_id[members] == OPENING, cloud.confidence[members], 0.0)))
     vals, cnt = np.unique(cloud.instance_id[members], return_counts=True)
-    dark, seen, image = _vote(views, c, rep, p) if views else (0, 0, 0.0)
-    appearance = 1.0 - (1.0 - classified) * (1.0 - image)
-    # share of the frames seeing it that agree; one agreeing frame is weak evidence: half weight
-    consistency = dark / seen * min(1.0, dark / p.min_frames) if seen else (1.0 if not views else 0.0)
-    target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
     # a blob's disk also holds its rim: the void is its low part
     z_open = float(np.median(xyz[:, 2]) if c.centre is None else np.percentile(xyz[:, 2], 25))
     near = np.asarray(tree.query_ball_point(rep[:2], p.ground_radius_m), dtype=np.int64)
@@ -198,41 +195,49 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
     close = near[(d >= inner) & (d <= max(p.vehicle_radius_m, inner + 0.5))]
     vehicle = float(np.mean(cloud.class_id[close] == _VEHICLE)) if len(close) else 0.0
     ring = near[(d >= inner) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
-
-    def evidence(recess: float, relief: float, enclosure: float, face: float, above: float, conf: float,
-                 verdict: str) -> OpeningEvidence:
-        return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
-                               side, dark, seen, image)
-
-    if len(ring) < 10:
-        return evidence(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "too few points around it to judge")
-    zr = cloud.xyz[ring, 2]
-    recess = float(np.median(zr) - z_open)
-    relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
-    enclosure = _enclosure(cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND), z_open - rep[2],
-                           p.min_rise_m)
-    face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
-    above = float(z_open - np.percentile(cloud.xyz[near, 2], 10)) if len(near) else 0.0
-    # a face needs the classifier too: a dark disk on any slope spans height
-    is_face = p.min_face_m <= face <= p.max_face_m and enclosure >= p.min_slope_share and classified >= 0.5
-    geometric = max(enclosure, min(1.0, face / 1.5) if is_face else 0.0)
-    conf = float(appearance * (0.5 + 0.5 * geometric) * consistency)
+    recess = relief = enclosure = face = above = geometric = 0.0
+    is_face = False
     # the frames must resolve it: a dark spot under min_pixels across is texture or noise
     min_side = max(p.min_side_m, p.min_pixels * float(np.median([v.gsd_m for v in views]))) if views else p.min_side_m
-    if vehicle > p.max_vehicle_share:
-        verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
-    elif above > p.max_above_ground_m and not is_face:  # a mouth's face in a slope spans its height
-        verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
-    elif face > p.max_face_m:
-        verdict = f"its points span {face:.1f} m of height (a tree or a wall, not a void)"
-    elif side < min_side:
-        verdict = f"too small for an entrance (side {side:.2f} m < {min_side:.2f} m)"
-    elif enclosure < p.min_enclosure and not is_face:
-        verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
-                   f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
-    elif c.centre is not None and (enclosure < p.min_enclosure_views or recess < p.min_recess_views_m):
-        verdict = (f"seen only by the frames, and no shaft: enclosure {enclosure:.0%} < {p.min_enclosure_views:.0%} "
-                   f"or recess {recess:.2f} m < {p.min_recess_views_m:.2f} m")
+    verdict: str | None = None
+    if len(ring) < 10:
+        verdict = "too few points around it to judge"
+    else:
+        zr = cloud.xyz[ring, 2]
+        recess = float(np.median(zr) - z_open)
+        relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
+        enclosure = _enclosure(cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND), z_open - rep[2],
+                               p.min_rise_m)
+        face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
+        above = float(z_open - np.percentile(cloud.xyz[near, 2], 10)) if len(near) else 0.0
+        # a face needs the classifier too: a dark disk on any slope spans height
+        is_face = p.min_face_m <= face <= p.max_face_m and enclosure >= p.min_slope_share and classified >= 0.5
+        geometric = max(enclosure, min(1.0, face / 1.5) if is_face else 0.0)
+        if vehicle > p.max_vehicle_share:
+            verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
+        elif above > p.max_above_ground_m and not is_face:  # a mouth's face in a slope spans its height
+            verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
+        elif face > p.max_face_m:
+            verdict = f"its points span {face:.1f} m of height (a tree or a wall, not a void)"
+        elif side < min_side:
+            verdict = f"too small for an entrance (side {side:.2f} m < {min_side:.2f} m)"
+        elif enclosure < p.min_enclosure and not is_face:
+            verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
+                       f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
+        elif c.centre is not None and (enclosure < p.min_enclosure_views or recess < p.min_recess_views_m):
+            verdict = (f"seen only by the frames, and no shaft: enclosure {enclosure:.0%} < "
+                       f"{p.min_enclosure_views:.0%} or recess {recess:.2f} m < {p.min_recess_views_m:.2f} m")
+    if views and verdict is None:
+        dark, seen, image = _vote(views, c, rep, p)
+    else:  # rejected on geometry: the frames are not asked; their blobs are reported
+        dark = seen = len(c.blob_frames)
+        image = float(np.clip(c.blob_contrast / 0.7, 0, 1)) if c.blob_frames else 0.0
+    appearance = 1.0 - (1.0 - classified) * (1.0 - image)
+    # share of the frames seeing it that agree; one agreeing frame is weak evidence: half weight
+    consistency = dark / seen * min(1.0, dark / p.min_frames) if seen else (1.0 if not views else 0.0)
+    conf = float(appearance * (0.5 + 0.5 * geometric) * (consistency if verdict is None else 1.0))
+    if verdict is not None:
+        pass
     elif views and (dark == 0 or dark < p.min_consistency * seen):
         verdict = f"dark or barred in only {dark} of the {seen} frames that see it"
     elif views and dark < p.min_frames and enclosure < p.min_enclosure:
@@ -242,7 +247,9 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
     else:
         verdict = "credible"
-    return evidence(recess, relief, enclosure, face, above, conf, verdict)
+    target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
+    return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
+                           side, dark, seen, image)
 
 
 def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
@@ -289,7 +296,7 @@ def _view_candidates(tree: cKDTree, blobs: list[Blob], views: Sequence[OpeningVi
                 break
             if v.index not in frames:
                 got = probe(v, centre, radius, p.view)
-                if got is not None and (got[0] >= p.view.dark_contrast or got[1] >= p.grate_min):
+                if got is not None and (got[0] >= p.view.dark_contrast or got[1] >= p.grate_min):  # dark or barred
                     frames.add(v.index)
         if len(frames) < need:
             continue
