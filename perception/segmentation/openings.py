@@ -167,7 +167,25 @@ def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: Openi
     return len(dark), len(seen), image
 
 
-def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, p: OpeningParams,
+@dataclass(frozen=True)
+class _Index:
+    """2-D trees over the cloud: all points (the ring), and a subsample of at most ``_GROUND_SAMPLE``
+    (``ground_ids``) for the local ground's percentile over ``ground_radius_m``."""
+
+    tree: cKDTree
+    ground: cKDTree
+    ground_ids: np.ndarray
+
+
+_GROUND_SAMPLE = 40_000
+
+
+def _index(cloud: SemanticCloud) -> _Index:
+    ids = np.arange(0, len(cloud), max(1, len(cloud) // _GROUND_SAMPLE))
+    return _Index(cKDTree(cloud.xyz[:, :2]), cKDTree(cloud.xyz[ids, :2]), ids)
+
+
+def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, p: OpeningParams,
            views: Sequence[OpeningView] | None) -> OpeningEvidence:
     """The evidence on one candidate: the cloud's geometry first, then (only where geometry allows
     an entrance, which keeps the cost down) the frames' vote."""
@@ -187,10 +205,13 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
     vals, cnt = np.unique(cloud.instance_id[members], return_counts=True)
     # a blob's disk also holds its rim: the void is its low part
     z_open = float(np.median(xyz[:, 2]) if c.centre is None else np.percentile(xyz[:, 2], 25))
-    near = np.asarray(tree.query_ball_point(rep[:2], p.ground_radius_m), dtype=np.int64)
+    near = np.asarray(index.tree.query_ball_point(rep[:2], p.ring_m[1]), dtype=np.int64)
     d = np.linalg.norm(cloud.xyz[near, :2] - rep[:2], axis=1)
     own = cloud.class_id[near] == OPENING if c.centre is None else d <= c.radius_m
     near, d = near[~own], d[~own]
+    ground = index.ground_ids[np.asarray(index.ground.query_ball_point(rep[:2], p.ground_radius_m), dtype=np.int64)]
+    dg = np.linalg.norm(cloud.xyz[ground, :2] - rep[:2], axis=1)
+    ground = ground[~(cloud.class_id[ground] == OPENING if c.centre is None else dg <= c.radius_m)]
     inner = max(p.ring_m[0], c.radius_m + 0.25 if c.centre is not None else 0.0)
     close = near[(d >= inner) & (d <= max(p.vehicle_radius_m, inner + 0.5))]
     vehicle = float(np.mean(cloud.class_id[close] == _VEHICLE)) if len(close) else 0.0
@@ -209,7 +230,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, tree: cKDTree, max_points: int, 
         enclosure = _enclosure(cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND), z_open - rep[2],
                                p.min_rise_m)
         face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
-        above = float(z_open - np.percentile(cloud.xyz[near, 2], 10)) if len(near) else 0.0
+        above = float(z_open - np.percentile(cloud.xyz[ground, 2], 10)) if len(ground) else 0.0
         # a face needs the classifier too: a dark disk on any slope spans height
         is_face = p.min_face_m <= face <= p.max_face_m and enclosure >= p.min_slope_share and classified >= 0.5
         geometric = max(enclosure, min(1.0, face / 1.5) if is_face else 0.0)
@@ -328,13 +349,13 @@ def judge_openings(cloud: SemanticCloud, max_points: int, params: OpeningParams 
     views = list(views) if views else []
     if len(cloud) == 0:
         return []
-    tree = cKDTree(cloud.xyz[:, :2])
+    index = _index(cloud)
     blobs = [b for v in views for b in view_blobs(v, p.view)] if views else []
     cands = [_attach_blobs(_Candidate(m, None, 0.0, frozenset(), 0.0), cloud, blobs) for m in _clusters(cloud, p)]
     if views:
         taken = np.array([cloud.xyz[c.members, :2].mean(axis=0) for c in cands]).reshape(-1, 2)
-        cands += _view_candidates(tree, blobs, views, taken, p)
-    out = [_judge(cloud, c, tree, max_points, p, views) for c in cands]
+        cands += _view_candidates(index.tree, blobs, views, taken, p)
+    out = [_judge(cloud, c, index, max_points, p, views) for c in cands]
     return sorted(out, key=lambda e: (not e.credible, -e.confidence))
 
 
