@@ -227,3 +227,14 @@ def test_a_survey_with_no_credible_opening_refuses_no_target_and_target_override
     assert report["targets"] == [] and report["error"]["message"].startswith("no target")
     result = run_survey(root, tmp_path / "out2", oracle="all", target_xyz=(2.0, 1.0, 0.0), stop_after="zones")
     assert result.report["targets"][0]["method"] == "override" and "zones" in result.report
+
+
+def test_bad_view_and_opening_params_are_refused() -> None:
+    from perception.errors import InputError
+
+    with pytest.raises(InputError):
+        _params(min_frames=0)
+    with pytest.raises(InputError):
+        _params(min_face_m=3.0)  # above max_face_m
+    with pytest.raises(InputError):
+        ViewParams(min_size_m=5.0)  # above max_size_m

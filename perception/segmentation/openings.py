@@ -1,34 +1,35 @@
-"""The hidden-space entrance from evidence: appearance and geometry together.
+"""The hidden-space entrance from evidence: appearance and geometry together, over several frames.
 
-Segmentation's opening (class 10) points are clustered (as :func:`~.targets.entrance_target` does);
-each cluster is then judged on the metric cloud around it:
+Candidates are segmentation's opening (class 10) clusters (as :func:`~.targets.entrance_target`
+forms them) and, with ``views`` (the registered frames, :mod:`~.opening_views`), groups of dark
+compact blobs, sized by each frame's ground sample distance, that at least ``min_frames`` frames
+find at one place, even where the classifier saw no opening.  Each is judged on the metric cloud:
 
-* **appearance**: the cluster's mean opening probability (dark void, grate) from segmentation;
-* **geometry**: enclosure, the share of 8 azimuth sectors of a ring around the cluster whose
-  ground rises at least ``min_rise_m`` above it: a shaft is enclosed on all sides, a culvert
-  mouth recessed into an embankment on three (wing walls and the slope), while a dark patch on
-  flat ground scores 0; a sector that is mostly vegetation, structure or vehicle does not count,
-  so a shadow between buildings and bushes or at a wall's foot is no void; or a dark
-  face: the cluster itself spans at least ``min_face_m`` of height (a mouth the UGV could drive
-  into, seen down its face) with ground rising on at least ``min_slope_share`` of the sectors
-  (a slope of earth, not a building or a bush beside a shadow);
-* **vetoes**: an opening well above the local ground that is no face in a slope (a roof top, a
-  vehicle's roof), or one with vehicle points close around it, is no entrance (vehicle points
-  never count as relief).  A roof vent is never a target, however dark: the UGV is lowered to
-  the ground and cannot reach a roof, so only a mouth's face in a slope may lie above the ground;
-* **size**: an entrance's side is at least ``min_side_m`` (a handful of dark voxels is none).
-
-With ``views`` (the registered frames, :mod:`~.opening_views`), the frames vote too: dark compact
-blobs sized by each frame's ground sample distance and seen at one place in at least two frames
-become candidates even where the classifier saw no opening, and every candidate is probed in
-every frame that sees it (darkness below its ring, grate periodicity).  ``consistency`` is the
-share of those frames that find it dark or barred; fewer than ``min_frames`` such frames (an
-opening seen in one frame only), or consistency below ``min_consistency``, is too weak.
+* **geometry**: enclosure, the share of the ground sectors (of 8 azimuths, in a ring around the
+  candidate) whose ground rises at least ``min_rise_m`` above it; a sector that is mostly
+  vegetation, structure or vehicle neither encloses nor counts, so a vent beside a wall is judged
+  on its open sides and a shadow at a wall's foot on the flat ground before it; a shaft scores 1,
+  a culvert mouth recessed into an embankment about 3/4, a dark patch on flat ground 0; or a dark
+  face: a classifier cluster spanning ``min_face_m``..``max_face_m`` of height (a mouth seen down
+  its face) with ground rising on ``min_slope_share`` of the sectors.  A candidate only the frames
+  found must be a shaft (``min_enclosure_views``, ``min_recess_views_m``);
+* **vetoes**: vehicle points close around it; well above the local ground and no face in a slope
+  (a roof or vehicle top); points spanning over ``max_face_m`` of height (a tree); a side below
+  ``min_side_m`` or ``min_pixels`` of the frames' ground sample distance (a handful of dark voxels,
+  or a spot the frames cannot resolve).  **Roof vents are never targets**, however dark: the UGV
+  is lowered to the ground and cannot reach a roof; only a mouth's face in a slope may rise above
+  the local ground;
+* **the frames' vote** (where geometry allows an entrance): each frame that sees the candidate is
+  probed for darkness below its local background and for a grate's periodic bars; it must be dark
+  or barred in at least ``min_consistency`` of them.  One agreeing frame is weak evidence: it
+  halves the confidence and needs an enclosed void (no face).
 
 Appearance = 1 - (1 - classifier) (1 - image) (either may carry it, both raise it); confidence =
-appearance x (0.5 + 0.5 x geometric score) x consistency (1 without views).  A cluster is
-credible when it has geometric evidence, passes the vetoes and the frames' vote and reaches
-``min_confidence``.  With none credible the caller refuses ("no target") unless the user gave one.
+appearance x (0.5 + 0.5 x geometric score) x consistency (agreeing / seeing frames, halved for one
+frame; 1 without views).  A candidate is credible when it passes all of the above and reaches
+``min_confidence``; the thresholds were set on benchmarks/bench_openings.py (photo-textured and
+procedural scenes with and without an opening, brighton_beach).  With none credible the caller
+refuses ("no target") unless the user gave one.
 """
 
 from __future__ import annotations
@@ -86,13 +87,17 @@ class OpeningParams:
         if not (0 < self.ring_m[0] < self.ring_m[1] <= self.ground_radius_m):
             raise InputError(f"opening params: need 0 < ring_m[0] < ring_m[1] <= ground_radius_m, got "
                              f"{self.ring_m}, {self.ground_radius_m}")
-        if self.link_m <= 0 or self.min_points < 1 or not 0 <= self.min_confidence <= 1:
+        if (self.link_m <= 0 or self.min_points < 1 or not 0 <= self.min_confidence <= 1 or self.min_frames < 1
+                or not 0 <= self.min_consistency <= 1 or self.min_pixels < 0
+                or not 0 < self.min_face_m < self.max_face_m):
             raise InputError(f"opening params: invalid {self}")
 
 
 @dataclass(frozen=True)
 class OpeningEvidence:
-    """One candidate and the evidence on it; ``verdict`` is ``credible`` or why it was rejected."""
+    """One candidate and the evidence on it; ``verdict`` is ``credible`` or why it was rejected.
+    ``side_m`` its size; ``frames_dark`` of ``frames_seen`` frames found it dark or barred (for a
+    candidate rejected on geometry: the frames whose blobs made it); ``image`` the frames' appearance."""
 
     target: Target
     appearance: float
