@@ -143,3 +143,17 @@ def test_a_dark_mouth_face_in_a_slope_is_credible_without_enclosure() -> None:
     cls[face] = OPENING  # the dark mouth seen down the slope: it spans 1.2 m of height
     found, _ = best_opening(_cloud(xy, z, cls), max_points=4000)
     assert found is not None and found.face_m >= 0.8 and found.enclosure < 0.6
+
+
+def test_a_long_dark_ditch_is_a_strip_not_an_entrance() -> None:
+    xy, z = _ground()
+    cls = np.full(len(z), GRASS)
+    ditch = (np.abs(xy[:, 0]) <= 5.0) & (np.abs(xy[:, 1]) <= 0.5)
+    z[ditch], cls[ditch] = -0.5, OPENING  # water in a ditch, taken for an opening by the classifier
+    found, judged = best_opening(_cloud(xy, z, cls), max_points=2000)
+    assert found is None and "a strip" in judged[0].verdict
+    shaft = _square(xy, 0.0, 0.0, 0.8)  # the same depth, compact: a shaft
+    z2, cls2 = np.zeros(len(z)), np.full(len(z), GRASS)
+    z2[shaft], cls2[shaft] = -0.5, OPENING
+    found, _ = best_opening(_cloud(xy, z2, cls2), max_points=2000)
+    assert found is not None

@@ -14,7 +14,8 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   its face) with ground rising on ``min_slope_share`` of the sectors.  A candidate only the frames
   found must be a shaft (``min_enclosure_views``, ``min_recess_views_m``);
 * **vetoes**: vehicle points close around it; well above the local ground and no face in a slope
-  (a roof or vehicle top); points spanning over ``max_face_m`` of height (a tree); a side below
+  (a roof or vehicle top); points spanning over ``max_face_m`` of height (a tree); a long strip
+  (``max_strip_m``, ``max_aspect``: a ditch the classifier took for an opening); a side below
   ``min_side_m`` or ``min_pixels`` of the frames' ground sample distance (a handful of dark voxels,
   or a spot the frames cannot resolve).  **Roof vents are never targets**, however dark: the UGV
   is lowered to the ground and cannot reach a roof; only a mouth's face in a slope may rise above
@@ -75,6 +76,9 @@ class OpeningParams:
     max_above_ground_m: float = 1.2
     vehicle_radius_m: float = 2.0
     max_vehicle_share: float = 0.2
+    #: a strip longer than this and ``max_aspect`` times its width is a ditch, a gutter or a shadow line
+    max_strip_m: float = 3.0
+    max_aspect: float = 3.5
     min_side_m: float = 0.4
     min_pixels: float = 4.0
     min_frames: int = 2
@@ -151,6 +155,15 @@ def _side_m(xy: np.ndarray) -> float:
         return 0.0
 
 
+def _extent_m(xy: np.ndarray) -> tuple[float, float]:
+    """Length and width (m) of points ``xy`` (N, 2) as a uniform rectangle of the same second
+    moments (sqrt(12) standard deviations along the principal axes)."""
+    if len(xy) < 3:
+        return 0.0, 0.0
+    ev = np.clip(np.linalg.eigvalsh(np.cov(xy.T)), 0.0, None)
+    return float(np.sqrt(12 * ev[1])), float(np.sqrt(12 * ev[0]))
+
+
 def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: OpeningParams) -> tuple[int, int, float]:
     """Frames that find the candidate dark or barred, frames that see it, and the image appearance.
     A frame's probe overrules its blob (a blob may lie beside the candidate); a blob counts alone
@@ -199,8 +212,10 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     if c.centre is None:
         rep, method = representative_point(xyz, max_points)
         side = _side_m(xyz[:, :2])
-    else:
+        length, width = _extent_m(xyz[:, :2])
+    else:  # a blob group is compact by construction (view_blobs' fill test)
         rep, method, side = c.centre, "views", 2.0 * c.radius_m
+        length = width = side
     if cloud.class_prob is not None:
         scores = cloud.class_prob[members].mean(axis=0)
         classified = float(scores[OPENING])
@@ -247,6 +262,8 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
             verdict = f"its points span {face:.1f} m of height (a tree or a wall, not a void)"
         elif side < min_side:
             verdict = f"too small for an entrance (side {side:.2f} m < {min_side:.2f} m)"
+        elif length > p.max_strip_m and length > p.max_aspect * width:
+            verdict = f"a strip {length:.1f} m long and {width:.1f} m wide (a ditch or a gutter, not an entrance)"
         elif enclosure < p.min_enclosure and not is_face:
             verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                        f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
