@@ -68,7 +68,7 @@ def erase_opening(scene: SynthScene) -> SynthScene:
 
 def scene_list(count: int, first_seed: int) -> list[dict]:
     """Specs: for each seed a texture bundle (kind in turn); every third seed also its erased
-    twin; and one procedural bundle per kind."""
+    twin; two textured culverts from 60 m at 10 cm per pixel; and one procedural bundle per kind."""
     out = []
     for k in range(count):
         seed = first_seed + k
@@ -81,6 +81,10 @@ def scene_list(count: int, first_seed: int) -> list[dict]:
         if k % 3 == 2:
             out.append({"name": f"tex_{kind}_{seed}_none", "kind": kind, "seed": seed, "alt": alt, "gsd": gsd,
                         "texture": True, "erase": True})
+    for k in range(2):  # culvert mouths from 60 m at the coarsest ground sample distance: few pixels
+        seed = first_seed + 50 + k
+        out.append({"name": f"tex_culvert60_{seed}", "kind": "culvert", "seed": seed, "alt": 60.0, "gsd": 0.10,
+                    "texture": True, "erase": False})
     for k, kind in enumerate(KINDS):
         alt = (25.0, 40.0, 60.0)[k]
         out.append({"name": f"proc_{kind}_{first_seed + k}", "kind": kind, "seed": first_seed + k, "alt": alt,
