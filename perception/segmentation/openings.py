@@ -1,40 +1,55 @@
-"""The hidden-space entrance from evidence: appearance and geometry together.
+"""The hidden-space entrance from evidence: appearance and geometry together, over several frames.
 
-Segmentation's opening (class 10) points are clustered (as :func:`~.targets.entrance_target` does);
-each cluster is then judged on the metric cloud around it:
+Candidates are segmentation's opening (class 10) clusters (as :func:`~.targets.entrance_target`
+forms them) and, with ``views`` (the registered frames, :mod:`~.opening_views`), groups of dark
+compact blobs, sized by each frame's ground sample distance, that at least ``min_frames`` frames
+find at one place, even where the classifier saw no opening.  Each is judged on the metric cloud:
 
-* **appearance**: the cluster's mean opening probability (dark void, grate) from segmentation;
-* **geometry**: enclosure, the share of 8 azimuth sectors of a ring around the cluster whose
-  ground rises at least ``min_rise_m`` above it: a shaft is enclosed on all sides, a culvert
-  mouth recessed into an embankment on three (wing walls and the slope), while a dark patch on
-  flat ground scores 0; a sector that is mostly vegetation, structure or vehicle does not count,
-  so a shadow between buildings and bushes or at a wall's foot is no void; or a dark
-  face: the cluster itself spans at least ``min_face_m`` of height (a mouth the UGV could drive
-  into, seen down its face) with ground rising on at least ``min_slope_share`` of the sectors
-  (a slope of earth, not a building or a bush beside a shadow);
-* **vetoes**: an opening well above the local ground that is no face in a slope (a roof top, a
-  vehicle's roof), or one with vehicle points close around it, is no entrance (vehicle points
-  never count as relief).
+* **geometry**: enclosure, the share of the ground sectors (of 8 azimuths, in a ring around the
+  candidate) whose ground rises at least ``min_rise_m`` above it; a sector that is mostly
+  vegetation, structure or vehicle neither encloses nor counts, so a vent beside a wall is judged
+  on its open sides and a shadow at a wall's foot on the flat ground before it; a shaft scores 1,
+  a culvert mouth recessed into an embankment about 3/4, a dark patch on flat ground 0; or a dark
+  face: a classifier cluster spanning ``min_face_m``..``max_face_m`` of height (a mouth seen down
+  its face) with ground rising on ``min_slope_share`` of the sectors.  A candidate only the frames
+  found must be a shaft (``min_enclosure_views``, ``min_recess_views_m``);
+* **vetoes**: vehicle points close around it; well above the local ground and no face in a slope
+  (a roof or vehicle top); points spanning over ``max_face_m`` of height (a tree); a long strip
+  (``max_strip_m``, ``max_aspect``: a ditch the classifier took for an opening); a side below
+  ``min_side_m`` or ``min_pixels`` of the frames' ground sample distance (a handful of dark voxels,
+  or a spot the frames cannot resolve).  **Roof vents are never targets**, however dark: the UGV
+  is lowered to the ground and cannot reach a roof; only a mouth's face in a slope may rise above
+  the local ground;
+* **the frames' vote** (where geometry allows an entrance): each frame that sees the candidate is
+  probed for darkness below its local background and for a grate's periodic bars; it must be dark
+  or barred in at least ``min_consistency`` of them.  One agreeing frame is weak evidence: it
+  halves the confidence and needs an enclosed void (no face).
 
-Confidence = appearance x (0.5 + 0.5 x geometric score); a cluster is credible when it has
-geometric evidence, passes the vetoes and reaches ``min_confidence``.  With none credible the
-caller refuses ("no target") unless the user gave one.
+Appearance = 1 - (1 - classifier) (1 - image) (either may carry it, both raise it); confidence =
+appearance x (0.5 + 0.5 x geometric score) x consistency (agreeing / seeing frames, halved for one
+frame; 1 without views).  A candidate is credible when it passes all of the above and reaches
+``min_confidence``; the thresholds were set on benchmarks/bench_openings.py (photo-textured and
+procedural scenes with and without an opening, brighton_beach).  With none credible the caller
+refuses ("no target") unless the user gave one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from perception.errors import InputError
+from perception.segmentation.opening_views import Blob, OpeningView, ViewParams, probe, view_blobs, views_from
 from perception.segmentation.targets import OPENING, Target, representative_point
 from perception.types import SemanticCloud
 
-__all__ = ["OpeningParams", "OpeningEvidence", "judge_openings", "best_opening", "evidence_report"]
+__all__ = ["OpeningParams", "OpeningEvidence", "OpeningView", "views_from", "judge_openings", "best_opening",
+           "evidence_report"]
 
 _VEHICLE = 9
 #: vegetation, structure, vehicle: what rises beside a shadow, not the sides of a void in the ground
@@ -51,25 +66,42 @@ class OpeningParams:
     ring_m: tuple[float, float] = (0.75, 4.0)
     ground_radius_m: float = 10.0
     min_rise_m: float = 0.25
-    min_enclosure: float = 0.6
+    min_enclosure: float = 0.7
+    #: a candidate only the frames found (no classifier support) must be a shaft: enclosed all round
+    min_enclosure_views: float = 0.85
+    min_recess_views_m: float = 0.5
     min_face_m: float = 0.8
+    max_face_m: float = 2.5
     min_slope_share: float = 0.25
     max_above_ground_m: float = 1.2
     vehicle_radius_m: float = 2.0
     max_vehicle_share: float = 0.2
+    #: a strip longer than this and ``max_aspect`` times its width is a ditch, a gutter or a shadow line
+    max_strip_m: float = 3.0
+    max_aspect: float = 3.5
+    min_side_m: float = 0.4
+    min_pixels: float = 4.0
+    min_frames: int = 2
+    min_consistency: float = 0.5
+    grate_min: float = 0.35
     min_confidence: float = 0.3
+    view: ViewParams = field(default_factory=ViewParams)
 
     def __post_init__(self) -> None:
         if not (0 < self.ring_m[0] < self.ring_m[1] <= self.ground_radius_m):
             raise InputError(f"opening params: need 0 < ring_m[0] < ring_m[1] <= ground_radius_m, got "
                              f"{self.ring_m}, {self.ground_radius_m}")
-        if self.link_m <= 0 or self.min_points < 1 or not 0 <= self.min_confidence <= 1:
+        if (self.link_m <= 0 or self.min_points < 1 or not 0 <= self.min_confidence <= 1 or self.min_frames < 1
+                or not 0 <= self.min_consistency <= 1 or self.min_pixels < 0
+                or not 0 < self.min_face_m < self.max_face_m):
             raise InputError(f"opening params: invalid {self}")
 
 
 @dataclass(frozen=True)
 class OpeningEvidence:
-    """One candidate and the evidence on it; ``verdict`` is ``credible`` or why it was rejected."""
+    """One candidate and the evidence on it; ``verdict`` is ``credible`` or why it was rejected.
+    ``side_m`` its size; ``frames_dark`` of ``frames_seen`` frames found it dark or barred (for a
+    candidate rejected on geometry: the frames whose blobs made it); ``image`` the frames' appearance."""
 
     target: Target
     appearance: float
@@ -81,6 +113,10 @@ class OpeningEvidence:
     vehicle_share: float
     confidence: float
     verdict: str
+    side_m: float = 0.0
+    frames_dark: int = 0
+    frames_seen: int = 0
+    image: float = 0.0
 
     @property
     def credible(self) -> bool:
@@ -97,83 +133,258 @@ def _clusters(cloud: SemanticCloud, p: OpeningParams) -> list[np.ndarray]:
     return [sel[comp == k] for k in np.flatnonzero(np.bincount(comp) >= p.min_points)]
 
 
-def _judge(cloud: SemanticCloud, members: np.ndarray, tree: cKDTree, max_points: int, p: OpeningParams
-           ) -> OpeningEvidence:
+@dataclass(frozen=True)
+class _Candidate:
+    """Cloud indices of the candidate's own points, its centre (3,) or None (the medoid), its
+    radius (m) and the frames whose blobs put it there."""
+
+    members: np.ndarray
+    centre: np.ndarray | None
+    radius_m: float
+    blob_frames: frozenset[int]
+    blob_contrast: float
+
+
+def _side_m(xy: np.ndarray) -> float:
+    """Side (m) of the square with the area of the points' convex hull (0 for fewer than 3)."""
+    if len(xy) < 3:
+        return 0.0
+    try:
+        return float(ConvexHull(xy).volume ** 0.5)
+    except QhullError:  # collinear
+        return 0.0
+
+
+def _extent_m(xy: np.ndarray) -> tuple[float, float]:
+    """Length and width (m) of points ``xy`` (N, 2) as a uniform rectangle of the same second
+    moments (sqrt(12) standard deviations along the principal axes)."""
+    if len(xy) < 3:
+        return 0.0, 0.0
+    ev = np.clip(np.linalg.eigvalsh(np.cov(xy.T)), 0.0, None)
+    return float(np.sqrt(12 * ev[1])), float(np.sqrt(12 * ev[0]))
+
+
+def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: OpeningParams) -> tuple[int, int, float]:
+    """Frames that find the candidate dark or barred, frames that see it, and the image appearance.
+    A frame's probe overrules its blob (a blob may lie beside the candidate); a blob counts alone
+    where its frame sees the candidate only in part.  (A frame's own depth does not vote: on real
+    rocky shores recesses are everywhere.)"""
+    seen, dark, scores = set(c.blob_frames), set(c.blob_frames), []
+    for v in views:
+        got = probe(v, xyz, c.radius_m, p.view)
+        if got is None:
+            continue
+        contrast, grate = got
+        seen.add(v.index)
+        scores.append(max(float(np.clip(contrast / 0.7, 0, 1)), grate))
+        if contrast >= p.view.dark_contrast or grate >= p.grate_min:
+            dark.add(v.index)
+        else:
+            dark.discard(v.index)
+    image = float(np.median(scores)) if scores else float(np.clip(c.blob_contrast / 0.7, 0, 1))
+    return len(dark), len(seen), image
+
+
+@dataclass(frozen=True)
+class _Index:
+    """2-D trees over the cloud: all points (the ring), and a subsample of at most ``_GROUND_SAMPLE``
+    (``ground_ids``) for the local ground's percentile over ``ground_radius_m``."""
+
+    tree: cKDTree
+    ground: cKDTree
+    ground_ids: np.ndarray
+
+
+_GROUND_SAMPLE = 40_000
+
+
+def _index(cloud: SemanticCloud) -> _Index:
+    ids = np.arange(0, len(cloud), max(1, len(cloud) // _GROUND_SAMPLE))
+    return _Index(cKDTree(cloud.xyz[:, :2]), cKDTree(cloud.xyz[ids, :2]), ids)
+
+
+def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, p: OpeningParams,
+           views: Sequence[OpeningView] | None) -> OpeningEvidence:
+    """The evidence on one candidate: the cloud's geometry first, then (only where geometry allows
+    an entrance, which keeps the cost down) the frames' vote."""
+    members = c.members
     xyz = cloud.xyz[members]
-    rep, method = representative_point(xyz, max_points)
+    if c.centre is None:
+        rep, method = representative_point(xyz, max_points)
+        side = _side_m(xyz[:, :2])
+        length, width = _extent_m(xyz[:, :2])
+    else:  # a blob group is compact by construction (view_blobs' fill test)
+        rep, method, side = c.centre, "views", 2.0 * c.radius_m
+        length = width = side
     if cloud.class_prob is not None:
         scores = cloud.class_prob[members].mean(axis=0)
-        appearance = float(scores[OPENING])
+        classified = float(scores[OPENING])
     else:
-        scores, appearance = None, float(cloud.confidence[members].mean())
+        scores = None
+        classified = float(np.mean(np.where(cloud.class_id[members] == OPENING, cloud.confidence[members], 0.0)))
     vals, cnt = np.unique(cloud.instance_id[members], return_counts=True)
-    target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
-    z_open = float(np.median(xyz[:, 2]))
-    near = np.asarray(tree.query_ball_point(rep[:2], p.ground_radius_m), dtype=np.int64)
-    near = near[cloud.class_id[near] != OPENING]
+    # a blob's disk also holds its rim: the void is its low part
+    z_open = float(np.median(xyz[:, 2]) if c.centre is None else np.percentile(xyz[:, 2], 25))
+    near = np.asarray(index.tree.query_ball_point(rep[:2], p.ring_m[1]), dtype=np.int64)
     d = np.linalg.norm(cloud.xyz[near, :2] - rep[:2], axis=1)
-    close = near[(d >= p.ring_m[0]) & (d <= p.vehicle_radius_m)]
+    own = cloud.class_id[near] == OPENING if c.centre is None else d <= c.radius_m
+    near, d = near[~own], d[~own]
+    ground = index.ground_ids[np.asarray(index.ground.query_ball_point(rep[:2], p.ground_radius_m), dtype=np.int64)]
+    dg = np.linalg.norm(cloud.xyz[ground, :2] - rep[:2], axis=1)
+    ground = ground[~(cloud.class_id[ground] == OPENING if c.centre is None else dg <= c.radius_m)]
+    inner = max(p.ring_m[0], c.radius_m + 0.25 if c.centre is not None else 0.0)
+    close = near[(d >= inner) & (d <= max(p.vehicle_radius_m, inner + 0.5))]
     vehicle = float(np.mean(cloud.class_id[close] == _VEHICLE)) if len(close) else 0.0
-    ring = near[(d >= p.ring_m[0]) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
+    ring = near[(d >= inner) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
+    recess = relief = enclosure = face = above = geometric = 0.0
+    is_face = False
+    # the frames must resolve it: a dark spot under min_pixels across is texture or noise
+    min_side = max(p.min_side_m, p.min_pixels * float(np.median([v.gsd_m for v in views]))) if views else p.min_side_m
+    verdict: str | None = None
     if len(ring) < 10:
-        return OpeningEvidence(target, appearance, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                               "too few points around it to judge")
-    zr = cloud.xyz[ring, 2]
-    recess = float(np.median(zr) - z_open)
-    relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
-    enclosure = _enclosure(cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND), z_open - rep[2],
-                           p.min_rise_m)
-    face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
-    above = float(z_open - np.percentile(cloud.xyz[near, 2], 10))
-    is_face = face >= p.min_face_m and enclosure >= p.min_slope_share
-    conf = appearance * (0.5 + 0.5 * max(enclosure, min(1.0, face / 1.5) if is_face else 0.0))
-    if vehicle > p.max_vehicle_share:
-        verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
-    elif above > p.max_above_ground_m and not is_face:  # a mouth's face in a slope spans its height
-        verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
-    elif enclosure < p.min_enclosure and not is_face:
-        verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
-                   f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
+        verdict = "too few points around it to judge"
+    else:
+        zr = cloud.xyz[ring, 2]
+        recess = float(np.median(zr) - z_open)
+        relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
+        enclosure = _enclosure(cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND), z_open - rep[2],
+                               p.min_rise_m)
+        face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
+        above = float(z_open - np.percentile(cloud.xyz[ground, 2], 10)) if len(ground) else 0.0
+        # a face needs the classifier too: a dark disk on any slope spans height
+        is_face = p.min_face_m <= face <= p.max_face_m and enclosure >= p.min_slope_share and classified >= 0.5
+        geometric = max(enclosure, min(1.0, face / 1.5) if is_face else 0.0)
+        if vehicle > p.max_vehicle_share:
+            verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
+        elif above > p.max_above_ground_m and not is_face:  # a mouth's face in a slope spans its height
+            verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
+        elif face > p.max_face_m:
+            verdict = f"its points span {face:.1f} m of height (a tree or a wall, not a void)"
+        elif side < min_side:
+            verdict = f"too small for an entrance (side {side:.2f} m < {min_side:.2f} m)"
+        elif length > p.max_strip_m and length > p.max_aspect * width:
+            verdict = f"a strip {length:.1f} m long and {width:.1f} m wide (a ditch or a gutter, not an entrance)"
+        elif enclosure < p.min_enclosure and not is_face:
+            verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
+                       f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
+        elif c.centre is not None and (enclosure < p.min_enclosure_views or recess < p.min_recess_views_m):
+            verdict = (f"seen only by the frames, and no shaft: enclosure {enclosure:.0%} < "
+                       f"{p.min_enclosure_views:.0%} or recess {recess:.2f} m < {p.min_recess_views_m:.2f} m")
+    if views and verdict is None:
+        dark, seen, image = _vote(views, c, rep, p)
+    else:  # rejected on geometry: the frames are not asked; their blobs are reported
+        dark = seen = len(c.blob_frames)
+        image = float(np.clip(c.blob_contrast / 0.7, 0, 1)) if c.blob_frames else 0.0
+    appearance = 1.0 - (1.0 - classified) * (1.0 - image)
+    # share of the frames seeing it that agree; one agreeing frame is weak evidence: half weight
+    consistency = dark / seen * min(1.0, dark / p.min_frames) if seen else (1.0 if not views else 0.0)
+    conf = float(appearance * (0.5 + 0.5 * geometric) * (consistency if verdict is None else 1.0))
+    if verdict is not None:
+        pass
+    elif views and (dark == 0 or dark < p.min_consistency * seen):
+        verdict = f"dark or barred in only {dark} of the {seen} frames that see it"
+    elif views and dark < p.min_frames and enclosure < p.min_enclosure:
+        verdict = (f"dark in {dark} frame only: weak evidence, which needs a void enclosed on "
+                   f"{p.min_enclosure:.0%} of its sides, not a face (enclosure {enclosure:.0%})")
     elif conf < p.min_confidence:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
     else:
         verdict = "credible"
-    return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, float(conf),
-                           verdict)
+    target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
+    return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
+                           side, dark, seen, image)
 
 
 def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
-               sectors: int = 8) -> float:
-    """Share of the azimuth sectors (with points) of ``rel`` (N, 3), positions relative to the
-    opening, whose median height rises ``min_rise_m`` above the opening's height ``z_open_rel``
-    and whose points are mostly ground (``not_ground`` (N,) marks the others)."""
+               sectors: int = 8, min_sectors: int = 4) -> float:
+    """Share of the ground sectors of ``rel`` (N, 3), positions relative to the opening, split in
+    ``sectors`` azimuths, whose median height rises ``min_rise_m`` above the opening's height
+    ``z_open_rel``.  A sector that is mostly not ground (``not_ground`` (N,): a wall, a bush, a
+    vehicle) neither encloses nor counts, so a vent beside a wall is judged on its open sides and
+    a shadow at a wall's foot on the flat ground before it; fewer than ``min_sectors`` ground
+    sectors (a ring seen in part) give 0."""
     k = np.floor((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
     high, seen = 0, 0
     for s in range(sectors):
-        z = rel[k == s, 2]
-        if len(z) < 3:
+        sel = k == s
+        if sel.sum() < 3 or not_ground[sel].mean() >= 0.5:
             continue
         seen += 1
-        high += int(np.median(z) - z_open_rel >= min_rise_m and not_ground[k == s].mean() < 0.5)
-    return high / seen if seen else 0.0
+        high += int(np.median(rel[sel, 2]) - z_open_rel >= min_rise_m)
+    return high / seen if seen >= min_sectors else 0.0
 
 
-def judge_openings(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None
-                   ) -> list[OpeningEvidence]:
-    """Every opening cluster with its evidence, credible ones first, then by descending confidence."""
-    p = params or OpeningParams()
-    clusters = _clusters(cloud, p)
-    if not clusters:
+def _view_candidates(tree: cKDTree, blobs: list[Blob], views: Sequence[OpeningView], taken: np.ndarray,
+                     p: OpeningParams) -> list[_Candidate]:
+    """Blobs of all frames joined within ``link_m`` of each other; a group away from the
+    classifier's clusters ``taken`` (K, 2) is a candidate of its own when at least
+    ``min_frames`` frames find it dark (its blobs' frames, then a probe of the others)."""
+    if not blobs:
         return []
-    tree = cKDTree(cloud.xyz[:, :2])
-    out = [_judge(cloud, m, tree, max_points, p) for m in clusters]
+    xy = np.array([b.xyz[:2] for b in blobs])
+    pairs = cKDTree(xy).query_pairs(max(2 * p.link_m, 1.0), output_type="ndarray")
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(blobs), len(blobs)))
+    _, comp = connected_components(g, directed=False)
+    need = min(p.min_frames, len(views))
+    out = []
+    for k in range(comp.max() + 1):
+        group = [blobs[i] for i in np.flatnonzero(comp == k)]
+        centre = np.median(np.array([b.xyz for b in group]), axis=0)
+        radius = float(np.median([b.radius_m for b in group]))
+        if len(taken) and np.min(np.linalg.norm(taken - centre[:2], axis=1)) <= max(1.0, radius):
+            continue
+        frames = {b.index for b in group}
+        for v in views:
+            if len(frames) >= need:
+                break
+            if v.index not in frames:
+                got = probe(v, centre, radius, p.view)
+                if got is not None and (got[0] >= p.view.dark_contrast or got[1] >= p.grate_min):  # dark or barred
+                    frames.add(v.index)
+        if len(frames) < need:
+            continue
+        members = np.asarray(tree.query_ball_point(centre[:2], max(radius, 0.3)), dtype=np.int64)
+        if len(members) < p.min_points:
+            continue
+        out.append(_Candidate(members, centre, radius, frozenset(b.index for b in group),
+                              float(np.mean([b.contrast for b in group]))))
+    return out
+
+
+def _attach_blobs(c: _Candidate, cloud: SemanticCloud, blobs: list[Blob]) -> _Candidate:
+    """A classifier cluster with the frames whose blobs lie on it and its radius from its hull."""
+    xy = cloud.xyz[c.members, :2]
+    radius = float(np.clip(0.5 * _side_m(xy), 0.3, 2.0))
+    mid = xy.mean(axis=0)
+    on = [b for b in blobs if np.linalg.norm(b.xyz[:2] - mid) <= max(1.0, radius + b.radius_m)]
+    return _Candidate(c.members, None, radius, frozenset(b.index for b in on),
+                      float(np.mean([b.contrast for b in on])) if on else 0.0)
+
+
+def judge_openings(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None,
+                   views: Sequence[OpeningView] | None = None) -> list[OpeningEvidence]:
+    """Every opening candidate with its evidence, credible ones first, then by descending confidence.
+
+    Candidates are the classifier's opening clusters and, with ``views``, groups of dark blobs
+    seen in several frames; without ``views`` the frames neither vote nor add candidates."""
+    p = params or OpeningParams()
+    views = list(views) if views else []
+    if len(cloud) == 0:
+        return []
+    index = _index(cloud)
+    blobs = [b for v in views for b in view_blobs(v, p.view)] if views else []
+    cands = [_attach_blobs(_Candidate(m, None, 0.0, frozenset(), 0.0), cloud, blobs) for m in _clusters(cloud, p)]
+    if views:
+        taken = np.array([cloud.xyz[c.members, :2].mean(axis=0) for c in cands]).reshape(-1, 2)
+        cands += _view_candidates(index.tree, blobs, views, taken, p)
+    out = [_judge(cloud, c, index, max_points, p, views) for c in cands]
     return sorted(out, key=lambda e: (not e.credible, -e.confidence))
 
 
-def best_opening(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None
-                 ) -> tuple[OpeningEvidence | None, list[OpeningEvidence]]:
+def best_opening(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None,
+                 views: Sequence[OpeningView] | None = None) -> tuple[OpeningEvidence | None, list[OpeningEvidence]]:
     """The most confident credible opening (None when there is none) and every candidate judged."""
-    judged = judge_openings(cloud, max_points, params)
+    judged = judge_openings(cloud, max_points, params, views)
     return (judged[0] if judged and judged[0].credible else None), judged
 
 
@@ -183,4 +394,6 @@ def evidence_report(e: OpeningEvidence) -> dict:
             "appearance": round(e.appearance, 3), "recess_m": round(e.recess_m, 3), "relief_m": round(e.relief_m, 3),
             "enclosure": round(e.enclosure, 3), "face_m": round(e.face_m, 3),
             "above_ground_m": round(e.above_ground_m, 3),
-            "vehicle_share": round(e.vehicle_share, 3), "confidence": round(e.confidence, 3), "verdict": e.verdict}
+            "vehicle_share": round(e.vehicle_share, 3), "side_m": round(e.side_m, 3), "image": round(e.image, 3),
+            "frames_dark": e.frames_dark, "frames_seen": e.frames_seen, "method": e.target.method,
+            "confidence": round(e.confidence, 3), "verdict": e.verdict}
