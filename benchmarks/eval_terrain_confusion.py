@@ -5,8 +5,11 @@ from its proposer with height cues from the bundle's true depth and poses (as at
 metric reconstruction), each pixel scored against its true label.  brighton_beach (no labels,
 only the pseudo-ground-truth ``terrain.npz`` class grid): every frame is classified by colour
 alone (no metric depth there), and each known DSM cell is scored in the frame where it projects
-nearest the image centre (as the data set's ortho was made; fx = ``fx_fit_to_dsm``).  Several
-models are scored in the same run, so the shipped model is the baseline.
+nearest the image centre (as the data set's ortho was made; fx = ``fx_fit_to_dsm``), at the
+working scale 0.5 (640x360, as the figures before issue 18's CNN were made) and at the scale a
+survey uses (``ClassicalParams.scale_for``: 370x208).  Several models are scored in the same run,
+so the shipped model is the baseline; the classifier's own time per frame (descriptors, patches,
+network; proposals excluded) is printed for each.
 
     python benchmarks/eval_terrain_confusion.py --model old=/tmp/old.pt --model new=weights.pt \
         --bundles B1 B2 --brighton ../shared/data/brighton_beach --md OUT.md
@@ -16,6 +19,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
+from collections import defaultdict
 from pathlib import Path
 
 import cv2
@@ -31,11 +36,17 @@ from perception.segmentation.terrain_classifier import TerrainClassifier, load_c
 NAMES = ("unknown", "paved", "soil", "grass", "gravel", "rock", "water", "vegetation", "structure", "vehicle",
          "opening")
 C = len(NAMES)
+#: classifier seconds and frames per (model id, frame size)
+TIMES: dict[tuple[int, tuple[int, int]], list[float]] = defaultdict(lambda: [0.0, 0])
 
 
 def _predict(clf: TerrainClassifier, small: np.ndarray, cues, params: ClassicalParams) -> np.ndarray:
     regions = params.proposer.labels(small, None if cues is None else cues.above)
+    t0 = time.perf_counter()
     ids, probs, _ = clf.classify_regions(small, regions, cues)
+    acc = TIMES[(id(clf), small.shape[:2])]
+    acc[0] += time.perf_counter() - t0
+    acc[1] += 1
     lut = np.zeros(int(ids.max()) + 1 if len(ids) else 1, np.int64)
     lut[ids] = probs.argmax(1)
     return np.where(regions >= 0, lut[np.clip(regions, 0, None)], 0)
@@ -59,10 +70,11 @@ def bundle_confusion(clf: TerrainClassifier, bundles: list[str], params: Classic
     return conf
 
 
-def brighton_confusion(clf: TerrainClassifier, root: Path, params: ClassicalParams) -> np.ndarray:
+def brighton_confusion(clf: TerrainClassifier, root: Path, params: ClassicalParams, runtime_scale: bool = False
+                       ) -> np.ndarray:
     terrain = read_terrain(root / "groundtruth" / "terrain.npz")
     cam = json.loads((root / "camera.json").read_text())
-    s = params.working_scale
+    s = params.scale_for(cam["height"], cam["width"]) if runtime_scale else params.working_scale
     fx, cx, cy = cam["fx_fit_to_dsm"] * s, (cam["width"] * s - 1) / 2, (cam["height"] * s - 1) / 2
     rows, cols = np.nonzero(np.isfinite(terrain.height) & (terrain.class_id > 0))
     world = np.column_stack([terrain.x0 + (cols + 0.5) * terrain.res, terrain.y0 + (rows + 0.5) * terrain.res,
@@ -128,9 +140,13 @@ def main() -> int:
             parts.append(markdown(f"{name} on held-out photo-textured bundles ({len(a.bundles)})", c))
             print(name, "held-out mIoU", round(miou(c)[0], 3), flush=True)
         if a.brighton:
-            c = brighton_confusion(clf, Path(a.brighton), params)
-            parts.append(markdown(f"{name} on brighton_beach (pseudo ground truth, colour only)", c))
-            print(name, "brighton mIoU", round(miou(c)[0], 3), flush=True)
+            for runtime, label in ((False, "640x360"), (True, "survey scale 370x208")):
+                c = brighton_confusion(clf, Path(a.brighton), params, runtime)
+                parts.append(markdown(f"{name} on brighton_beach at {label} (pseudo ground truth, colour only)", c))
+                print(name, f"brighton {label} mIoU", round(miou(c)[0], 3), flush=True)
+        for (key, hw), (sec, n) in TIMES.items():
+            if key == id(clf):
+                print(f"{name}: classifier {1000 * sec / n:.0f} ms per {hw[1]}x{hw[0]} frame ({n} frames)", flush=True)
     text = "\n".join(parts)
     print(text)
     if a.md:

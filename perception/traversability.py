@@ -25,6 +25,12 @@ measure.  Fusion is a product, ``T = T_geo · T_sem^(1 − α) · p_conf``: τ <
 lower T (τ = 0 vetoes) but never lift it above geometry's verdict, and α = 1 is geometry alone.
 The blend of eq. 16 could lift a cell geometry rejects (T_geo = 0.2, τ = 0.9 gives 0.55) and let a
 τ = 0 class pass once T_geo > 0.1 at α < 0.5.
+
+p_conf holds the classifier's confidence too: a cloud with class probabilities gives each cell
+the mean share of its points' probability on classes a UGV may cross (τ > 0, not unknown;
+:func:`semantic_confidence`), and ``conf`` = depth confidence × that share.  A cell labelled
+grass at 60 % with 40 % on water gets T <= 0.6 T_geo and cannot pass T_th; a paved/soil mix
+keeps its confidence.  The geometric certification itself reads depth confidence alone.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from scipy import ndimage
 
 from perception.bev import N_CLASSES, BevGrid, GridWindow, grid_cloud
 from perception.config import TraversabilityConfig
+from perception.errors import InputError
 from perception.maps_io import load_maps_npz, save_maps_npz
 from perception.types import SemanticCloud, TraversabilityMap
 
@@ -54,6 +61,7 @@ __all__ = [
     "ramp_up",
     "tau_lookup",
     "fuse",
+    "semantic_confidence",
     "with_alpha",
     "smallest_eigenvector_sym3",
     "save_maps_npz",
@@ -260,13 +268,25 @@ def fuse(T_geo: np.ndarray, T_sem: np.ndarray, conf: np.ndarray, known: np.ndarr
     return np.where(known, T_geo * sem * conf, 0.0)
 
 
+def semantic_confidence(class_prob: np.ndarray, cfg: TraversabilityConfig) -> np.ndarray:
+    """(N,) share of each point's class probabilities (N, C) on classes with τ > 0 other than unknown."""
+    safe = tau_lookup(cfg) > 0
+    safe[0] = False
+    if np.ndim(class_prob) != 2 or np.shape(class_prob)[1] != len(safe):
+        raise InputError(f"cloud class_prob must be (N, {len(safe)}), got {np.shape(class_prob)}")
+    return np.clip(np.asarray(class_prob, np.float64)[:, safe].sum(1), 0.0, 1.0)
+
+
 def with_alpha(tmap: TraversabilityMap, alpha: float) -> np.ndarray:
     """The fused T (rows, cols) of ``tmap`` recomputed for another α (α = 1: geometry only)."""
     return fuse(tmap.T_geo, tmap.T_sem, tmap.conf, tmap.known, alpha)
 
 
-def traversability_from_grid(grid: BevGrid, cfg: TraversabilityConfig | None = None) -> TraversabilityMap:
-    """Every traversability layer of a gridded cloud (or of a ground-truth height/class grid)."""
+def traversability_from_grid(grid: BevGrid, cfg: TraversabilityConfig | None = None,
+                             sem_conf: np.ndarray | None = None) -> TraversabilityMap:
+    """Every traversability layer of a gridded cloud (or of a ground-truth height/class grid);
+    ``sem_conf`` (rows, cols) is the classifier's confidence per cell (:func:`semantic_confidence`),
+    None when the classes are given as certain."""
     cfg = cfg or TraversabilityConfig()
     known = grid.known
     height = np.where(known, grid.height, np.nan)
@@ -284,6 +304,8 @@ def traversability_from_grid(grid: BevGrid, cfg: TraversabilityConfig | None = N
     )
     t_geo = np.where(certified, 0.5 * (1.0 + t_geo), 0.0)  # the geometric veto; S ranks certified cells
     t_sem = np.where(known, tau_lookup(cfg)[grid.class_id], 0.0)
+    if sem_conf is not None:
+        conf = conf * np.where(known, np.clip(sem_conf, 0.0, 1.0), 0.0)  # p_conf: depth x classifier
     T = fuse(t_geo, t_sem, conf, known, cfg.alpha)
     log.debug("traversability: %d of %d cells known, %d occupied", int(known.sum()), known.size, int(occ.sum()))
     return TraversabilityMap(
@@ -307,4 +329,10 @@ def traversability_map(
     with the origin snapped to a multiple of ``d_res``.  NaN points raise :class:`InputError`.
     """
     cfg = cfg or TraversabilityConfig()
-    return traversability_from_grid(grid_cloud(source, cfg.d_res, window), cfg)
+    grid = grid_cloud(source, cfg.d_res, window)
+    sem_conf = None
+    if isinstance(source, SemanticCloud) and source.class_prob is not None:
+        rows, cols = grid.known.shape
+        q = semantic_confidence(source.class_prob, cfg)
+        sem_conf = grid_cloud((source.xyz, source.class_id, q), cfg.d_res, (grid.x0, grid.y0, rows, cols)).conf
+    return traversability_from_grid(grid, cfg, sem_conf)

@@ -161,7 +161,11 @@ def test_classifier_learns_save_load_roundtrip(tmp_path: Path, tiny_classifier) 
 
 
 def test_shipped_weights_load_and_are_small() -> None:
-    assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 1_000_000
+    assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 2_000_000
     clf = load_classifier()
-    p = clf.predict_proba(np.zeros((2, N_FEATURES), np.float32))
+    img = np.random.default_rng(0).integers(0, 255, (40, 60, 3), dtype=np.uint8)
+    lab = np.zeros((40, 60), np.int32)
+    lab[:, 30:] = 5
+    ids, p, counts = clf.classify_regions(img, lab)
+    assert ids.tolist() == [0, 5] and counts.tolist() == [1200, 1200]
     assert p.shape == (2, N_CLASSES) and np.allclose(p.sum(1), 1, atol=1e-5)

@@ -82,7 +82,9 @@ def test_bank_samples_give_each_class_regions_without_height_cues(tmp_path: Path
     from perception.segmentation.descriptors import N_FEATURES
 
     root, crops = _fake_data(tmp_path)
-    feats, labels = bank_samples(load_bank(root, "train", crops), per_class=15, seed=1)
+    s = bank_samples(load_bank(root, "train", crops), per_class=15, seed=1)
+    feats, labels = s.feats, s.labels
+    assert s.patches.shape[:2] == (len(labels), 3) and s.patches.dtype == np.uint8
     assert feats.shape[1] == N_FEATURES and len(labels) >= 15
     assert set(labels.tolist()) == {3}
     assert np.all(feats[:, -1] == 0)  # coverage flag: no height cues

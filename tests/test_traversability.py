@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.reference_traversability import reference_layers  # noqa: E402
 from perception.bev import GridWindow, grid_cloud, window_of_points  # noqa: E402
-from perception.config import TraversabilityConfig  # noqa: E402
+from perception.config import TraversabilityConfig, ZoneConfig  # noqa: E402
 from perception.errors import InputError  # noqa: E402
 from perception.maps_io import MAP_LAYERS, load_maps_npz, save_maps_npz  # noqa: E402
 from perception.render_maps import UNKNOWN_RGB, render_layer, render_layer_png, render_traversability_pngs  # noqa: E402
@@ -437,3 +437,33 @@ def test_zone_hook_refuses_footprints_geometry_does_not_certify():
     T_geo[:, 30:] = 0.9
     c = zone_candidates(replace(m, T_geo=T_geo), np.array([5.0, 5.0]), ZoneConfig())
     assert len(c) and (c.x >= 30 * RES + 0.6).all()
+
+
+def test_classifier_confidence_flows_into_p_conf_and_blocks_uncertain_cells():
+    """A flat grass field the classifier is unsure of (40 % water) cannot pass T_th; one that is
+    sure (or unsure only between crossable classes) keeps geometry's T; certification ignores it."""
+    rng = np.random.default_rng(8)
+    n = 4000
+    xyz = np.c_[rng.uniform(0, 5, (n, 2)), rng.normal(0, 0.005, n)]
+    cls = np.full(n, 3, np.uint8)
+    depth_conf = np.full(n, 0.95, np.float32)
+    ids = np.full(n, -1, np.int32)
+    sure, unsure, safe_mix = (np.zeros((n, 11), np.float32) for _ in range(3))
+    sure[:, 3] = 1.0
+    unsure[:, 3], unsure[:, 6] = 0.6, 0.4
+    safe_mix[:, 3], safe_mix[:, 1] = 0.5, 0.5
+    c = cfg()
+    t_th = ZoneConfig().T_th
+    plain = traversability_map((xyz, cls, depth_conf), c)
+    maps = {k: traversability_map(SemanticCloud(xyz, cls, ids, depth_conf, p), c)
+            for k, p in (("sure", sure), ("unsure", unsure), ("mix", safe_mix))}
+    inner = plain.known & (plain.T_geo > 0.5)
+    assert inner.sum() > 100 and (plain.T[inner] >= t_th).mean() > 0.9
+    for k in ("sure", "mix"):
+        np.testing.assert_allclose(maps[k].T, plain.T, atol=1e-6)
+    u = maps["unsure"]
+    np.testing.assert_allclose(u.T_geo, plain.T_geo)  # geometry's verdict is untouched
+    np.testing.assert_allclose(u.conf[inner], 0.95 * 0.6, atol=1e-6)
+    assert (u.T[inner] < t_th).all()
+    with pytest.raises(InputError, match="class_prob"):
+        traversability_map(SemanticCloud(xyz, cls, ids, depth_conf, sure[:, :5]), c)

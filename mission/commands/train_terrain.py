@@ -13,7 +13,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bundles", nargs="+", required=True, help="survey bundles carrying groundtruth/labels/")
     p.add_argument("--out", required=True, help="where to write the model (.pt)")
     p.add_argument("--frame-step", type=int, default=4, help="use every N-th frame of each bundle")
-    p.add_argument("--epochs", type=int, default=300, help="full-batch training epochs")
+    p.add_argument("--model", choices=("cnn", "mlp"), default="cnn",
+                   help="cnn: a small CNN on patches plus the region descriptor; mlp: the descriptor alone")
+    p.add_argument("--epochs", type=int, default=None,
+                   help="training epochs (default: 20 mini-batch epochs for cnn, 300 full-batch for mlp)")
+    p.add_argument("--patch-px", type=int, default=32, help="cnn: patch side in processed pixels")
+    p.add_argument("--patches", type=int, default=3, help="cnn: patches per region")
+    p.add_argument("--threads", type=int, default=2, help="cnn: torch CPU threads")
     p.add_argument("--seed", type=int, default=0, help="torch seed")
     p.add_argument("--bank", default=None, help="data folder of the texture bank's photos (../shared/data): "
                    "adds colour-only regions cut from its train crops")
@@ -22,22 +28,27 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from perception.segmentation.terrain_classifier import fit_classifier
+    from perception.segmentation.terrain_classifier import PatchSpec, Samples, fit_classifier, fit_patch_classifier
     from perception.segmentation.training import bundle_samples
 
     t0 = time.perf_counter()
-    feats, labels = bundle_samples(args.bundles, frame_step=args.frame_step)
+    spec = PatchSpec(args.patches, args.patch_px)
+    samples = bundle_samples(args.bundles, frame_step=args.frame_step, patches=spec, seed=args.seed)
     n_bank = 0
     if args.bank is not None:
         from mission.sim.texture_bank import load_bank
         from mission.sim.texture_bank.patches import bank_samples
 
-        bf, bl = bank_samples(load_bank(args.bank, "train"), args.bank_per_class, seed=args.seed)
-        feats, labels, n_bank = np.concatenate([feats, bf]), np.concatenate([labels, bl]), len(bl)
-    clf, rep = fit_classifier(feats, labels, epochs=args.epochs, seed=args.seed)
-    meta = {"bundles": [str(b) for b in args.bundles], "frame_step": args.frame_step, "epochs": args.epochs,
+        bank = bank_samples(load_bank(args.bank, "train"), args.bank_per_class, seed=args.seed, patches=spec)
+        samples, n_bank = Samples.concat([samples, bank]), len(bank.labels)
+    if args.model == "cnn":
+        epochs = args.epochs or 20
+        clf, rep = fit_patch_classifier(samples, epochs=epochs, seed=args.seed, threads=args.threads)
+    else:
+        epochs = args.epochs or 300
+        clf, rep = fit_classifier(samples.feats, samples.labels, epochs=epochs, seed=args.seed)
+    meta = {"model": args.model, "bundles": [str(b) for b in args.bundles], "frame_step": args.frame_step,
+            "epochs": epochs, "patches": [spec.n_patches, spec.size_px] if args.model == "cnn" else None,
             "seed": args.seed, "bank": args.bank, "bank_regions": n_bank, "samples": rep.samples,
             "class_counts": rep.class_counts, "train_accuracy": rep.train_accuracy}
     path = clf.save(args.out, meta)

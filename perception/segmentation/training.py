@@ -22,7 +22,7 @@ from perception.segmentation.classical import ClassicalParams, working_image
 from perception.segmentation.height_cues import HeightCues, height_cues
 from perception.segmentation.masks import resize_labels
 from perception.segmentation.proposals import RegionProposer
-from perception.segmentation.terrain_classifier import training_samples
+from perception.segmentation.terrain_classifier import PatchSpec, Samples, training_samples
 
 __all__ = ["bundle_samples"]
 
@@ -30,12 +30,14 @@ log = logging.getLogger("dropzone.segmentation")
 
 
 def bundle_samples(bundles: Sequence[str | Path], params: ClassicalParams | None = None, frame_step: int = 2,
-                   height: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Descriptors (K, F) and class ids (K,) of the labelled regions of ``bundles``."""
+                   height: bool = True, patches: PatchSpec | None = None, seed: int = 0) -> Samples:
+    """Descriptors, class ids and patches (:class:`PatchSpec`, random centres from ``seed``) of
+    the labelled regions of ``bundles``."""
     params = params or ClassicalParams()
+    rng = np.random.default_rng([seed, 22])
     if frame_step < 1:
         raise InputError(f"train-terrain: frame_step must be >= 1, got {frame_step}")
-    feats, labels = [], []
+    parts: list[Samples] = []
     pp = params.proposer
     if not isinstance(pp, RegionProposer):
         raise InputError("train-terrain: training regions come from the classical RegionProposer")
@@ -66,10 +68,8 @@ def bundle_samples(bundles: Sequence[str | Path], params: ClassicalParams | None
                 depth = read_depth(gt / "depth" / f"{rec.index:06d}.npy")
                 cues = height_cues(depth, bundle.camera.K, poses[rec.index], small.shape[:2], params.height)
             regions = pp.labels(small, None if cues is None else cues.above)
-            f, c, _ = training_samples(small, regions, truth_small, cues=cues)
-            feats.append(f)
-            labels.append(c)
-        log.info("train-terrain: %s: %d regions so far", bundle.root, sum(len(c) for c in labels))
-    if not feats:
+            parts.append(training_samples(small, regions, truth_small, cues=cues, patches=patches, rng=rng))
+        log.info("train-terrain: %s: %d regions so far", bundle.root, sum(len(p.labels) for p in parts))
+    if not parts:
         raise InputError("train-terrain: no bundles")
-    return np.concatenate(feats), np.concatenate(labels)
+    return Samples.concat(parts)

@@ -14,7 +14,7 @@ import numpy as np
 from mission.sim.texture_bank.bank import TextureBank
 from mission.sim.texture_bank.sensor import randomise_frame
 from perception.segmentation.classical import ClassicalParams
-from perception.segmentation.terrain_classifier import training_samples
+from perception.segmentation.terrain_classifier import PatchSpec, Samples, training_samples
 
 __all__ = ["bank_samples"]
 
@@ -35,11 +35,11 @@ def _view(rgb: np.ndarray, src_gsd_m: float, working_scale: float, rng: np.rando
 
 
 def bank_samples(bank: TextureBank, per_class: int = 400, seed: int = 0,
-                 params: ClassicalParams | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Descriptors (K, F) and class ids (K,) of about ``per_class`` regions per bank class (no height cues)."""
+                 params: ClassicalParams | None = None, patches: PatchSpec | None = None) -> Samples:
+    """Descriptors, class ids and patches of about ``per_class`` regions per bank class (no height cues)."""
     params = params or ClassicalParams()
     rng = np.random.default_rng([seed, 21])
-    feats, labels = [], []
+    parts: list[Samples] = []
     for cls in bank.classes:
         crops = bank.crops[cls]
         got, tries = 0, 0
@@ -50,8 +50,7 @@ def bank_samples(bank: TextureBank, per_class: int = 400, seed: int = 0,
             if view is None:
                 continue
             regions = params.proposer.labels(view)
-            f, c, _ = training_samples(view, regions, np.full(regions.shape, cls, np.uint8))
-            feats.append(f)
-            labels.append(c)
-            got += len(c)
-    return np.concatenate(feats), np.concatenate(labels)
+            parts.append(training_samples(view, regions, np.full(regions.shape, cls, np.uint8), patches=patches,
+                                          rng=rng))
+            got += len(parts[-1].labels)
+    return Samples.concat(parts)
