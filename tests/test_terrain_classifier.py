@@ -16,6 +16,7 @@ from perception.segmentation.terrain_classifier import (
     Samples,
     TerrainClassifier,
     _mlp,
+    fit_classifier,
     fit_patch_classifier,
     load_classifier,
     training_samples,
@@ -87,3 +88,20 @@ def test_a_34_feature_mlp_checkpoint_reads_its_legacy_columns(tmp_path: Path) ->
         want = torch.softmax(model(torch.from_numpy(feats[:, LEGACY_COLUMNS])), 1).numpy()
     np.testing.assert_allclose(clf.predict_proba(feats), want, atol=1e-6)
     assert clf.predict_proba(feats).shape == (4, N_CLASSES)
+
+
+def test_an_mlp_ensemble_averages_its_members_and_round_trips(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    feats = rng.normal(size=(200, N_FEATURES)).astype(np.float32)
+    labels = np.where(feats[:, 0] > 0, 1, 3)
+    one, _ = fit_classifier(feats, labels, epochs=60, lr=1e-2, height_dropout=False)
+    ens, rep = fit_classifier(feats, labels, epochs=60, lr=1e-2, height_dropout=False, members=3)
+    assert rep.train_accuracy > 0.9
+    first = TerrainClassifier(ens.model.members[0], ens.mean, ens.std)
+    np.testing.assert_allclose(first.predict_proba(feats), one.predict_proba(feats), atol=1e-5)  # member 0 = seed 0
+    members = [TerrainClassifier(m, ens.mean, ens.std).predict_proba(feats) for m in ens.model.members]
+    np.testing.assert_allclose(ens.predict_proba(feats), np.mean(members, 0), atol=1e-5)
+    again = load_classifier(ens.save(tmp_path / "ens.pt"))
+    np.testing.assert_allclose(again.predict_proba(feats), ens.predict_proba(feats), atol=1e-6)
+    with pytest.raises(InputError, match="members"):
+        fit_classifier(feats, labels, epochs=1, members=0)

@@ -33,11 +33,13 @@ def test_shipped_model_classifies_held_out_real_crops_better_than_chance(shared_
         sy, sx = cls.shape[0] / bgr.shape[0], cls.shape[1] / bgr.shape[1]
         for c in (c for c in crops if (c["set"], c["frame"]) == (name, index)):
             x, y, w, h = c["rect"]
-            win = cls[int(y * sy):max(int((y + h) * sy), int(y * sy) + 1), int(x * sx):max(int((x + w) * sx), int(x * sx) + 1)]
+            r0, c0 = int(y * sy), int(x * sx)
+            win = cls[r0:max(int((y + h) * sy), r0 + 1), c0:max(int((x + w) * sx), c0 + 1)]
             got = int(np.bincount(win.reshape(-1), minlength=11).argmax())
             hits += got == c["class"]
             per_class[c["class"]] += 1
     n = len(crops)
     chance = max(per_class.values()) / n  # always answering the commonest class
     assert n >= 15 and len(per_class) >= 6
+    print(f"{hits}/{n} held-out real crops right (chance {chance:.2f})")
     assert hits / n >= max(2 * chance, 0.4), f"{hits}/{n} crops right (chance {chance:.2f})"

@@ -13,8 +13,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bundles", nargs="+", required=True, help="survey bundles carrying groundtruth/labels/")
     p.add_argument("--out", required=True, help="where to write the model (.pt)")
     p.add_argument("--frame-step", type=int, default=4, help="use every N-th frame of each bundle")
-    p.add_argument("--model", choices=("cnn", "mlp"), default="cnn",
-                   help="cnn: a small CNN on patches plus the region descriptor; mlp: the descriptor alone")
+    p.add_argument("--model", choices=("mlp", "cnn"), default="mlp",
+                   help="mlp: an MLP over the region descriptor; cnn: a small CNN on patches plus the descriptor")
+    p.add_argument("--members", type=int, default=1,
+                   help="mlp: an ensemble of this many MLPs (seeds seed, seed+1, ...)")
     p.add_argument("--epochs", type=int, default=None,
                    help="training epochs (default: 20 mini-batch epochs for cnn, 300 full-batch for mlp)")
     p.add_argument("--patch-px", type=int, default=32, help="cnn: patch side in processed pixels")
@@ -32,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from perception.segmentation.training import bundle_samples
 
     t0 = time.perf_counter()
-    spec = PatchSpec(args.patches, args.patch_px)
+    spec = PatchSpec(args.patches, args.patch_px) if args.model == "cnn" else PatchSpec(1, 8)  # mlp: no patches
     samples = bundle_samples(args.bundles, frame_step=args.frame_step, patches=spec, seed=args.seed)
     n_bank = 0
     if args.bank is not None:
@@ -46,9 +48,10 @@ def run(args: argparse.Namespace) -> int:
         clf, rep = fit_patch_classifier(samples, epochs=epochs, seed=args.seed, threads=args.threads)
     else:
         epochs = args.epochs or 300
-        clf, rep = fit_classifier(samples.feats, samples.labels, epochs=epochs, seed=args.seed)
+        clf, rep = fit_classifier(samples.feats, samples.labels, epochs=epochs, seed=args.seed, members=args.members)
     meta = {"model": args.model, "bundles": [str(b) for b in args.bundles], "frame_step": args.frame_step,
             "epochs": epochs, "patches": [spec.n_patches, spec.size_px] if args.model == "cnn" else None,
+            "members": args.members if args.model == "mlp" else None,
             "seed": args.seed, "bank": args.bank, "bank_regions": n_bank, "samples": rep.samples,
             "class_counts": rep.class_counts, "train_accuracy": rep.train_accuracy}
     path = clf.save(args.out, meta)

@@ -25,7 +25,8 @@ from skimage.feature import local_binary_pattern
 from perception.errors import InputError
 from perception.segmentation.height_cues import HeightCues
 
-__all__ = ["N_FEATURES", "N_COLOUR_FEATURES", "N_TEXTURE_FEATURES", "LEGACY_COLUMNS", "N_HEIGHT_FEATURES", "region_descriptors", "region_patches", "drop_height"]
+__all__ = ["N_FEATURES", "N_COLOUR_FEATURES", "N_TEXTURE_FEATURES", "LEGACY_COLUMNS", "N_HEIGHT_FEATURES",
+           "region_descriptors", "region_patches", "drop_height"]
 
 _GRAD_EDGES = np.array([1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0])  # Sobel magnitude of L (0..100 scale)
 N_TEXTURE_FEATURES = 10 + 3 + 1 + 2

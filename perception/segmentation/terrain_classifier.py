@@ -74,6 +74,23 @@ def _mlp(n_in: int, hidden: int) -> nn.Module:
                          nn.Linear(hidden, N_CLASSES))
 
 
+class MlpEnsemble(nn.Module):
+    """Log of the mean class probabilities of several MLPs trained from different seeds: on
+    photos no training set holds, one MLP's answer moves with its seed; the mean moves less."""
+
+    def __init__(self, n_in: int, hidden: int, members: int) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(_mlp(n_in, hidden) for _ in range(members))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        p = torch.stack([torch.softmax(m(x), dim=1) for m in self.members]).mean(0)
+        return torch.log(p.clamp_min(1e-12))
+
+
+def _mlp_model(n_in: int, hidden: int, members: int) -> nn.Module:
+    return _mlp(n_in, hidden) if members == 1 else MlpEnsemble(n_in, hidden, members)
+
+
 class PatchNet(nn.Module):
     """Logits (N, C) of descriptors (N, F) standardised and patches (N, 3, S, S) in [-2, 2]:
     three 3x3 conv layers (16, 32, 32 channels, 2x2 max-pooling between), global mean pooling,
@@ -171,7 +188,9 @@ class TerrainClassifier:
         state = {k: v.to(torch.float32) for k, v in self.model.state_dict().items()}
         tmp = path.with_name(path.name + ".tmp")
         ps = self.patches
+        members = len(self.model.members) if isinstance(self.model, MlpEnsemble) else 1
         torch.save({"format": _FORMATS[ps is not None], "n_features": len(self.mean), "hidden": _HIDDEN,
+                    "members": members,
                     "n_patches": 0 if ps is None else ps.n_patches, "patch_px": 0 if ps is None else ps.size_px,
                     "state_dict": state, "mean": torch.from_numpy(self.mean), "std": torch.from_numpy(self.std),
                     "meta": meta or {}}, tmp)
@@ -201,7 +220,10 @@ def load_classifier(path: str | Path | None = None) -> TerrainClassifier:
         spec = PatchSpec(int(ckpt["n_patches"]), int(ckpt["patch_px"]))
         model = PatchNet(n_in, int(ckpt["hidden"]))
     else:
-        model = _mlp(n_in, int(ckpt["hidden"]))
+        members = int(ckpt.get("members", 1))
+        if members < 1:
+            raise InputError(f"terrain model {path}: {members} ensemble members")
+        model = _mlp_model(n_in, int(ckpt["hidden"]), members)
     try:
         model.load_state_dict(ckpt["state_dict"])
     except RuntimeError as exc:
@@ -263,9 +285,11 @@ def _check(feats: np.ndarray, labels: np.ndarray) -> None:
 
 
 def fit_classifier(feats: np.ndarray, labels: np.ndarray, epochs: int = 300, seed: int = 0,
-                   lr: float = 3e-3, height_dropout: bool = True) -> tuple[TerrainClassifier, TrainReport]:
+                   lr: float = 3e-3, height_dropout: bool = True, members: int = 1
+                   ) -> tuple[TerrainClassifier, TrainReport]:
     """Train the ``mlp`` form on descriptors (K, F) and class ids (K,) (full-batch AdamW,
-    class-balanced loss).
+    class-balanced loss); ``members`` > 1 trains that many from seeds ``seed``, ``seed + 1``, ...
+    and averages their probabilities (:class:`MlpEnsemble`).
 
     With ``height_dropout`` every sample that has height cues is also given without them
     (:func:`~perception.segmentation.descriptors.drop_height`), so the model classifies frames
@@ -280,27 +304,36 @@ def fit_classifier(feats: np.ndarray, labels: np.ndarray, epochs: int = 300, see
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a 128-wide MLP gains nothing from threads; they only contend
     try:
-        return _fit(feats, labels, epochs, seed, lr, t0)
+        if members < 1:
+            raise InputError(f"train-terrain: members must be >= 1, got {members}")
+        return _fit(feats, labels, epochs, seed, lr, t0, members)
     finally:
         torch.set_num_threads(threads)
 
 
-def _fit(feats: np.ndarray, labels: np.ndarray, epochs: int, seed: int, lr: float, t0: float
+def _fit(feats: np.ndarray, labels: np.ndarray, epochs: int, seed: int, lr: float, t0: float, members: int
          ) -> tuple[TerrainClassifier, TrainReport]:
-    torch.manual_seed(seed)
     mean = feats.mean(0).astype(np.float32)
     std = np.maximum(feats.std(0), 1e-6).astype(np.float32)
     x = torch.from_numpy(((feats - mean) / std).astype(np.float32))
     y = torch.from_numpy(labels.astype(np.int64))
     counts, w = _class_weights(labels)
-    model = _mlp(N_FEATURES, _HIDDEN)
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     loss_fn = nn.CrossEntropyLoss(weight=w)
-    for _ in range(epochs):
-        opt.zero_grad()
-        loss = loss_fn(model(x), y)
-        loss.backward()
-        opt.step()
+    nets = []
+    for k in range(members):
+        torch.manual_seed(seed + k)
+        net = _mlp(N_FEATURES, _HIDDEN)
+        opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+        for _ in range(epochs):
+            opt.zero_grad()
+            loss = loss_fn(net(x), y)
+            loss.backward()
+            opt.step()
+        nets.append(net)
+    model: nn.Module = nets[0]
+    if members > 1:
+        model = MlpEnsemble(N_FEATURES, _HIDDEN, members)
+        model.members = nn.ModuleList(nets)
     clf = TerrainClassifier(model, mean, std)
     acc = float((clf.predict_proba(feats).argmax(1) == labels).mean())
     rep = TrainReport(len(labels), {int(c): int(n) for c, n in enumerate(counts) if n}, acc, time.perf_counter() - t0)

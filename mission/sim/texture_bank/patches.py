@@ -39,6 +39,7 @@ def bank_samples(bank: TextureBank, per_class: int = 400, seed: int = 0,
     """Descriptors, class ids and patches of about ``per_class`` regions per bank class (no height cues)."""
     params = params or ClassicalParams()
     rng = np.random.default_rng([seed, 21])
+    patch_rng = np.random.default_rng([seed, 23])  # the views do not depend on the patches asked for
     parts: list[Samples] = []
     for cls in bank.classes:
         crops = bank.crops[cls]
@@ -51,6 +52,6 @@ def bank_samples(bank: TextureBank, per_class: int = 400, seed: int = 0,
                 continue
             regions = params.proposer.labels(view)
             parts.append(training_samples(view, regions, np.full(regions.shape, cls, np.uint8), patches=patches,
-                                          rng=rng))
+                                          rng=patch_rng))
             got += len(parts[-1].labels)
     return Samples.concat(parts)
