@@ -2,13 +2,14 @@
 
 Two forms share one interface (:meth:`TerrainClassifier.classify_regions`):
 
-* ``mlp``: an MLP over a :func:`~perception.segmentation.descriptors.region_descriptors` vector;
+* ``mlp``: an MLP, or the mean of several (:class:`MlpEnsemble`), over a
+  :func:`~perception.segmentation.descriptors.region_descriptors` vector — the shipped form;
 * ``cnn``: a small CNN over ``n_patches`` RGB patches cut inside the region
   (:func:`~perception.segmentation.descriptors.region_patches`, at the processed resolution)
   whose pooled features join the same descriptor (so the height cues) in the MLP head; a
-  region's probabilities are the mean over its patches.  Colour statistics of one region do not
-  tell paved from a roof or riprap from grass on photos the model never saw; the texture and
-  context around it do more.
+  region's probabilities are the mean over its patches.  On the held-out rendered scenes it is
+  on a par with the MLP, on brighton_beach's real frames worse, at twice the cost
+  (``weights/README.md``), so it is an option of ``train-terrain``, not the default.
 
 Descriptors are standardised with the training set's mean/std, stored in the checkpoint with the
 weights.  Training (CPU, minutes) uses regions of the classical proposals of labelled frames, each
