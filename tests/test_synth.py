@@ -144,7 +144,7 @@ def test_ground_truth_files(bundle: Path) -> None:
     assert set(np.unique(terrain.traversable[np.isin(terrain.class_id, (4, 5, 6, 7, 8, 9, 10))])) == {False}
     scene = read_scene(bundle / "groundtruth/scene.json")
     assert scene["kind"] == "culvert" and len(scene["entrance"]["xyz"]) == 3
-    assert b.meta.target_hint == pytest.approx(tuple(scene["entrance"]["xyz"]))
+    assert b.meta.target_hint is None  # the entrance is truth: a survey must find it, not read it
     assert b.meta.origin is not None
     survey = json.loads((bundle / "survey.json").read_text())
     assert survey["created"].startswith("2024-")

@@ -243,7 +243,8 @@ def synthesize_with_stats(
         vehicle_id="synth-uav",
         created=_created(p.seed),
         origin=origin,
-        target_hint=tuple(exyz),  # type: ignore[arg-type]
+        # no target hint: the entrance is the scene's truth, and a survey must find it (or be told
+        # with --target), never read it from the bundle
         notes=f"synthetic {p.scene} scene, seed {p.seed}, altitude {p.altitude:g} m",
         extra={"synthetic": True},
     )
