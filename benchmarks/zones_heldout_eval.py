@@ -8,7 +8,7 @@ each runs :func:`mission.pipeline.run_survey` with no oracle (classical reconstr
 segmentation), and :func:`mission.evaluation.evaluate_all` scores the output against its truth.
 
     python benchmarks/zones_heldout_eval.py [--data ../shared/data] [--count 6] [--first-seed 300]
-        [--frames 16] [--overlap 0.8] [--work /tmp/zones_heldout]
+        [--frames 16] [--overlap 0.8] [--work /tmp/zones_heldout] [--given-target]
 
 Prints one JSON row per scene (outcome, zone safety and reachability, entrance error, mIoU, the
 refusal's reason) and the totals: selected-safe, selected-UNSAFE, refused.  Bundles are kept in
@@ -34,6 +34,7 @@ from mission.sim.texture_bank.retexture import retexture
 from mission.sim.texture_bank.sensor import randomise_frame
 from perception.config import Config
 from perception.errors import DropzoneError
+from perception.groundtruth import read_scene, scene_entrance_xyz
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -52,12 +53,18 @@ def write_survey_bundle(spec: BundleSpec, bank: TextureBank, out: Path, frames: 
                           frame_hook=lambda rgb, i: randomise_frame(rgb, np.random.default_rng([spec.seed, 20, i])))
 
 
-def one(bundle: Path, out: Path) -> dict:
-    """Survey ``bundle`` into ``out`` with the CPU backends and score it against its truth."""
+def one(bundle: Path, out: Path, given_target: bool) -> dict:
+    """Survey ``bundle`` into ``out`` with the CPU backends and score it against its truth; with
+    ``given_target`` the entrance is given as a user's ``--target`` would (zones judged alone)."""
     t0 = time.perf_counter()
     refused = None
+    target: tuple[float, float, float] | None = None
+    if given_target:
+        scene = bundle / "groundtruth" / "scene.json"
+        xyz = scene_entrance_xyz(read_scene(scene), scene)
+        target = None if xyz is None else (float(xyz[0]), float(xyz[1]), float(xyz[2]))
     try:
-        run_survey(bundle, out, Config())
+        run_survey(bundle, out, Config(), target_xyz=target)
     except DropzoneError as exc:
         refused = f"{type(exc).__name__}: {exc}"
     wall = time.perf_counter() - t0
@@ -77,6 +84,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--overlap", type=float, default=0.8, help="forward overlap from frame to frame")
     ap.add_argument("--work", type=Path, default=Path("/tmp/zones_heldout"))
+    ap.add_argument("--given-target", action="store_true",
+                    help="give the true entrance as --target (zone safety without the opening detector)")
     args = ap.parse_args()
     bank = load_bank(args.data, "test")
     rows = []
@@ -85,7 +94,8 @@ def main() -> None:
         bundle = args.work / f"{spec.kind}_{seed}"
         if not (bundle / "survey.json").is_file():
             write_survey_bundle(spec, bank, bundle, args.frames, args.overlap)
-        row = {**one(bundle, args.work / f"{bundle.name}-out"), "altitude_m": round(spec.altitude_m, 1)}
+        out = args.work / f"{bundle.name}-{'target' if args.given_target else 'found'}-out"
+        row = {**one(bundle, out, args.given_target), "altitude_m": round(spec.altitude_m, 1)}
         rows.append(row)
         print(json.dumps(row), flush=True)
     n = {k: sum(r["outcome"] == k for r in rows) for k in ("safe", "UNSAFE", "refused")}
