@@ -267,6 +267,8 @@ class CaptureResult:
     skipped_blank: int = 0
     skipped_invalid: int = 0
     dropped_pending: int = 0
+    #: companion monotonic time of the last frame kept (None when none was)
+    last_frame_t: float | None = None
 
 
 class SurveyRecorder:
@@ -456,7 +458,8 @@ class SurveyRecorder:
         self.skipped_no_odometry += len(pending)
         return CaptureResult(self.bundle_dir, committed, self.skipped_no_odometry,
                              getattr(self.source, "skipped", 0), self.odometry_samples, time.monotonic() - t0, stopped,
-                             self.skipped_blank, self.skipped_invalid, self.dropped_pending)
+                             self.skipped_blank, self.skipped_invalid, self.dropped_pending,
+                             self._last_frame_t if self.committed else None)
 
     async def _flush_pending(self, pending: list[CapturedFrame]) -> int:
         n = 0

@@ -45,6 +45,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import json
 import logging
 import math
 import time
@@ -66,7 +67,8 @@ from mission.signing import load_signing_key, signature_verdict
 from mission.state_machine import SubmitResult, SurveyMachine, SurveyRequest, SurveyState, SurveyStatus
 from mission.survey_state import InterruptedSurvey, SurveyStateFile, recover_interrupted
 from mission.upload import MissionClient, UploadReport
-from mission.worker import run_in_worker
+from mission.worker import Worker, run_in_worker
+from perception import atomic
 from perception.bundle import SurveyMeta
 from perception.config import Config
 from perception.errors import DropzoneError, InputError, UploadFailed
@@ -94,11 +96,11 @@ Pipeline = Callable[..., Any]
 
 
 def default_pipeline(bundle_dir: Path, out_dir: Path, config: Config, oracle: str | None = None,
-                     progress: Callable[[str, float], None] | None = None) -> Any:
+                     progress: Callable[[str, float], None] | None = None, live: dict[str, Any] | None = None) -> Any:
     """:func:`mission.pipeline.run_survey`, imported in the worker process only."""
     from mission.pipeline import run_survey
 
-    return run_survey(bundle_dir, out_dir, config, oracle=oracle, progress=progress)
+    return run_survey(bundle_dir, out_dir, config, oracle=oracle, progress=progress, live=live)  # type: ignore[arg-type]
 
 
 def request_from_command(msg: Any) -> SurveyRequest:
@@ -650,6 +652,57 @@ class SurveyDaemon:
 
     # ------------------------------------------------------------------ the survey
 
+    async def _start_live(self, bundle_dir: Path, out_dir: Path) -> Worker | None:
+        """The live worker (:mod:`mission.live`), started with the capture; None when disabled or it
+        cannot start (processing then runs as a batch after the capture)."""
+        if not self.cfg.live_processing or self.pipeline is not default_pipeline:
+            return None
+        from mission.live import live_survey
+
+        worker = Worker(live_survey, (bundle_dir, out_dir, self.config), {"oracle": self.oracle}, gated=True)
+        try:
+            return await worker.start()
+        except OSError as exc:  # no process could be spawned: the batch worker will say so too
+            log.warning("live worker did not start (%s): processing after the capture", exc)
+            await worker.close()
+            return None
+
+    async def _process(self, live: Worker | None, bundle_dir: Path, out_dir: Path,
+                       on_progress: Callable[[str, float], None], summary: dict[str, Any]) -> Any:
+        """The pipeline's result: from the live worker, released now, or — when it is off, gone or
+        dies — from a fresh batch worker over the bundle on disk (:func:`mission.live.collect`)."""
+        args, kwargs = (bundle_dir, out_dir, self.config), {"oracle": self.oracle}
+        if live is None:  # a custom pipeline (tests, the demo's oracle) need not take ``live``
+            summary["live"] = {"mode": "batch", "reason": "live processing off"}
+            return await run_in_worker(self.pipeline, args, kwargs, on_progress=on_progress,
+                                       stage_budget_s=self.cfg.stage_budget_s)
+        from mission.live import collect
+
+        result, summary["live"] = await collect(live, self.pipeline, args, kwargs, on_progress=on_progress,
+                                                stage_budget_s=self.cfg.stage_budget_s)
+        if summary["live"].get("mode") == "batch":
+            self.link.statustext("dropzone: live worker lost, batch processing", mavlink.MAV_SEVERITY_WARNING)
+        return result
+
+    @staticmethod
+    def _record_latency(summary: dict[str, Any], out_dir: Path, last_frame_t: float | None, plan_ready: float,
+                        uploaded: float) -> None:
+        """``last_frame_to_verified_upload_s`` (and the pipeline's share of it, to the plan) in the
+        summary and in ``OUT/report.json``; times on the companion's monotonic clock."""
+        if last_frame_t is None:
+            return
+        latency = {"last_frame_to_verified_upload_s": round(uploaded - last_frame_t, 3),
+                   "last_frame_to_plan_s": round(plan_ready - last_frame_t, 3),
+                   "upload_s": round(uploaded - plan_ready, 3)}
+        summary["latency"] = latency
+        path = out_dir / "report.json"
+        try:
+            report = json.loads(path.read_text())
+            report["latency"] = latency
+            atomic.write_json(path, report)
+        except (OSError, ValueError) as exc:  # the mission is up; a report we cannot amend is only logged
+            log.warning("could not add the latency to %s: %s", path, exc)
+
     async def _run_survey(self, request: SurveyRequest, survey_id: int) -> None:
         m = self.machine
         summary: dict[str, Any] = {"survey_id": survey_id}
@@ -696,31 +749,35 @@ class SurveyDaemon:
                                   link_ok=lambda: link.connected, should_stop=lambda: self._stop_capture,
                                   odometry_timeout_s=ccfg.odometry_timeout_s, max_pending=ccfg.max_pending_frames,
                                   min_contrast=ccfg.min_frame_contrast)
-        cap = await recorder.record(request.duration_s, request.max_frames,
-                                    progress=lambda f, msg: m.progress(f, msg, "capture"))
-        summary["capture"] = {"frames": cap.frames, "skipped_no_odometry": cap.skipped_no_odometry,
-                              "skipped_source": cap.skipped_source, "skipped_blank": cap.skipped_blank,
-                              "skipped_invalid": cap.skipped_invalid, "dropped_pending": cap.dropped_pending,
-                              "odometry_samples": cap.odometry_samples,
-                              "duration_s": round(cap.duration_s, 3), "stopped": cap.stopped}
-        require_frames(cap, ccfg.min_good_frames)
-        if recorder.writer is not None and link.origin is not None and meta.origin is None:
-            try:
-                recorder.writer.update_meta(SurveyMeta(**{**meta.__dict__, "origin": link.origin}))
-            except OSError as exc:
-                raise CaptureStorageError(f"survey bundle {bundle_dir}: cannot update survey.json: {exc}") from exc
-        link.statustext(f"dropzone {survey_id}: captured {cap.frames} frames")
+        live = await self._start_live(bundle_dir, out_dir)
+        try:
+            cap = await recorder.record(request.duration_s, request.max_frames,
+                                        progress=lambda f, msg: m.progress(f, msg, "capture"))
+            summary["capture"] = {"frames": cap.frames, "skipped_no_odometry": cap.skipped_no_odometry,
+                                  "skipped_source": cap.skipped_source, "skipped_blank": cap.skipped_blank,
+                                  "skipped_invalid": cap.skipped_invalid, "dropped_pending": cap.dropped_pending,
+                                  "odometry_samples": cap.odometry_samples,
+                                  "duration_s": round(cap.duration_s, 3), "stopped": cap.stopped}
+            require_frames(cap, ccfg.min_good_frames)
+            if recorder.writer is not None and link.origin is not None and meta.origin is None:
+                try:
+                    recorder.writer.update_meta(SurveyMeta(**{**meta.__dict__, "origin": link.origin}))
+                except OSError as exc:
+                    raise CaptureStorageError(f"survey bundle {bundle_dir}: cannot update survey.json: {exc}") from exc
+            link.statustext(f"dropzone {survey_id}: captured {cap.frames} frames")
 
-        m.advance(SurveyState.PROCESSING, "processing", "start")
+            m.advance(SurveyState.PROCESSING, "processing", "start")
 
-        def on_progress(stage: str, frac: float) -> None:
-            if m.state is SurveyState.PROCESSING and stage.startswith(PLANNING_STAGES):
-                m.advance(SurveyState.PLANNING, f"planning: {stage}", stage)
-            m.progress(frac, f"{stage} {frac:.0%}", stage)
+            def on_progress(stage: str, frac: float) -> None:
+                if m.state is SurveyState.PROCESSING and stage.startswith(PLANNING_STAGES):
+                    m.advance(SurveyState.PLANNING, f"planning: {stage}", stage)
+                m.progress(frac, f"{stage} {frac:.0%}", stage)
 
-        result = await run_in_worker(self.pipeline, (bundle_dir, out_dir, self.config),
-                                     {"oracle": self.oracle}, on_progress=on_progress,
-                                     stage_budget_s=cfg.stage_budget_s)
+            result = await self._process(live, bundle_dir, out_dir, on_progress, summary)
+        finally:
+            if live is not None:
+                await live.close()
+        plan_ready = time.monotonic()
         self.last_result = result
         summary["stopped_after"] = result.stopped_after
         summary["report"] = {k: result.report.get(k) for k in ("selected_zone", "timings_s", "scale")
@@ -747,6 +804,7 @@ class SurveyDaemon:
         summary["upload"] = report.to_dict()
         if not report.ok:
             raise UploadFailed(f"{report.error}; previous mission {report.previous_mission}")
+        self._record_latency(summary, Path(result.out_dir), cap.last_frame_t, plan_ready, time.monotonic())
         link.statustext(f"dropzone {survey_id}: mission of {len(items)} items uploaded and verified")
         ddto = getattr(result, "ddto", None)
         if ddto is not None and len(ddto.zones) > 0:

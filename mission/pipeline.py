@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from mission.live import CACHE_DIRNAME
 from mission.tlog import read_tlog_odometry
 from perception import atomic
 from perception.bundle import SurveyBundle, read_bundle
@@ -135,8 +136,17 @@ def _reconstruct(run: _Run) -> Reconstruction:
 
     frames = _LazyFrames(run.bundle, list(range(len(run.bundle.frames))))
     cfg = run.config.reconstruction
-    return reconstruct(frames, run.bundle.camera, backend=cfg.backend, config=cfg,
-                       progress=lambda f, message="": run.progress("reconstruct", f))
+    cache = run.out / CACHE_DIRNAME
+    run.report["cache"] = {"dir": str(cache), "before": _cache_entries(cache)}
+    recon = reconstruct(frames, run.bundle.camera, backend=cfg.backend, config=cfg,
+                        progress=lambda f, message="": run.progress("reconstruct", f), cache_dir=cache)
+    run.report["cache"]["after"] = _cache_entries(cache)
+    return recon
+
+
+def _cache_entries(cache: Path) -> dict[str, int]:
+    """Feature and pair entries in the reconstruction cache (any settings)."""
+    return {kind: sum(1 for _ in cache.glob(f"*/{kind}/*.npz")) for kind in ("features", "pairs")}
 
 
 def _ground_scale(run: _Run, recon: Reconstruction) -> tuple[Reconstruction, dict[str, Any]]:
@@ -216,12 +226,16 @@ def run_survey(
     progress: Progress | None = None,
     target_xyz: tuple[float, float, float] | None = None,
     stop_after: str | None = None,
+    live: dict[str, Any] | None = None,
 ) -> SurveyResult:
     """Run the whole offline pipeline on a survey bundle and write ``out_dir``.
 
     ``target_xyz`` overrides the entrance found by segmentation (world ENU metres).
     ``stop_after`` ends the run after the named stage (the daemon uses it while a stage is
     missing; tests use it to time a prefix).  Raises the stage's :class:`DropzoneError`.
+    Per-frame reconstruction work is cached in ``out_dir/cache`` and reused from there (what
+    the daemon's live worker computed during the capture, :mod:`mission.live`); ``live`` is what
+    that worker reports (``report["live"]``; ``{"mode": "batch"}`` without one).
     """
     config = config or Config()
     if oracle is not None and oracle not in ORACLES:
@@ -239,6 +253,7 @@ def run_survey(
                 "oracle": oracle, "origin": b.meta.origin},
         backend={"reconstruction": "oracle" if geo_oracle else config.reconstruction.backend,
                  "segmentation": "oracle" if sem_oracle else config.segmentation.backend},
+        live=dict(live) if live is not None else {"mode": "batch"},
     )
     plan: MissionPlan | None = None
     try:

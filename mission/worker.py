@@ -30,7 +30,7 @@ from typing import Any
 
 from perception.errors import DropzoneError
 
-__all__ = ["StageBudgetExceeded", "WorkerCrashed", "run_in_worker"]
+__all__ = ["StageBudgetExceeded", "Worker", "WorkerCrashed", "run_in_worker"]
 
 log = logging.getLogger("dropzone.worker")
 
@@ -81,6 +81,99 @@ def _get(q: Any, timeout_s: float) -> Any:
         return None
 
 
+class Worker:
+    """One spawned process running ``fn(*args, progress=..., **kwargs)``.
+
+    With ``gated`` the function also gets ``go=`` (a multiprocessing Event) that :meth:`release`
+    sets: the daemon starts the worker with the capture (it does per-frame work until then, see
+    :mod:`mission.live`) and releases it when the capture has ended.  Stage budgets count from
+    :meth:`result` on, so the capture's length never counts against one.
+    """
+
+    def __init__(self, fn: Callable[..., Any], args: tuple = (), kwargs: dict | None = None, *,
+                 gated: bool = False) -> None:
+        self._ctx = mp.get_context("spawn")
+        self._q = self._ctx.Queue()
+        kw = dict(kwargs or {})
+        self._go = self._ctx.Event() if gated else None
+        if self._go is not None:
+            kw["go"] = self._go
+        self._proc = self._ctx.Process(target=_entry, args=(self._q, fn, args, kw, os.getpid()),
+                                       name="dropzone-worker", daemon=True)
+
+    async def start(self) -> Worker:
+        await asyncio.get_running_loop().run_in_executor(None, self._proc.start)
+        return self
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
+    @property
+    def exitcode(self) -> int | None:
+        return self._proc.exitcode
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def release(self) -> None:
+        """Set the ``go`` event of a gated worker (a no-op otherwise)."""
+        if self._go is not None:
+            self._go.set()
+
+    async def result(self, on_progress: Callable[[str, float], None] | None = None,
+                     stage_budget_s: float = 300.0, poll_s: float = 0.1) -> Any:
+        """The function's result or its exception (see :func:`run_in_worker`); closes the worker."""
+        q, proc = self._q, self._proc
+        loop = asyncio.get_running_loop()
+        stage, stage_t0 = "start", time.monotonic()
+        dead_polls = 0
+        try:
+            while True:
+                item = await loop.run_in_executor(None, _get, q, poll_s)
+                now = time.monotonic()
+                if item is None:
+                    if not proc.is_alive():
+                        dead_polls += 1  # drain what the process may have queued before exiting
+                        if dead_polls > 3:
+                            raise WorkerCrashed(f"worker process exited with code {proc.exitcode} "
+                                                f"during stage {stage!r}")
+                    if now - stage_t0 > stage_budget_s:
+                        raise StageBudgetExceeded(f"stage {stage!r} exceeded its budget of {stage_budget_s:g} s")
+                    continue
+                kind = item[0]
+                if kind == "progress":
+                    _, name, frac = item
+                    if name != stage:
+                        stage, stage_t0 = name, now
+                    elif now - stage_t0 > stage_budget_s:
+                        raise StageBudgetExceeded(f"stage {stage!r} exceeded its budget of {stage_budget_s:g} s")
+                    if on_progress is not None:
+                        on_progress(name, frac)
+                elif kind == "result":
+                    return item[1]
+                else:
+                    _, exc, tb = item
+                    if not isinstance(exc, DropzoneError):
+                        log.error("worker raised:\n%s", tb)
+                        raise WorkerCrashed(f"{type(exc).__name__}: {exc}") from exc
+                    raise exc
+        finally:
+            await self.close()
+
+    async def close(self) -> None:
+        """Stop the process (terminate, then kill) and close its queue; safe to call twice."""
+        proc = self._proc
+        if proc.pid is not None:
+            if proc.is_alive():
+                proc.terminate()
+            await asyncio.get_running_loop().run_in_executor(None, proc.join, 2.0)
+            if proc.is_alive():
+                proc.kill()
+        self._q.close()
+
+
 async def run_in_worker(
     fn: Callable[..., Any],
     args: tuple = (),
@@ -97,47 +190,10 @@ async def run_in_worker(
     :class:`WorkerCrashed` when the process dies without a result.  Cancelling the awaiting
     task terminates the process.
     """
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    proc = ctx.Process(target=_entry, args=(q, fn, args, kwargs or {}, os.getpid()), name="dropzone-worker",
-                       daemon=True)
-    loop = asyncio.get_running_loop()
-    await loop.run_in_executor(None, proc.start)
-    stage, stage_t0 = "start", time.monotonic()
-    dead_polls = 0
+    worker = Worker(fn, args, kwargs)
     try:
-        while True:
-            item = await loop.run_in_executor(None, _get, q, poll_s)
-            now = time.monotonic()
-            if item is None:
-                if not proc.is_alive():
-                    dead_polls += 1  # drain what the process may have queued before exiting
-                    if dead_polls > 3:
-                        raise WorkerCrashed(f"worker process exited with code {proc.exitcode} during stage {stage!r}")
-                if now - stage_t0 > stage_budget_s:
-                    raise StageBudgetExceeded(f"stage {stage!r} exceeded its budget of {stage_budget_s:g} s")
-                continue
-            kind = item[0]
-            if kind == "progress":
-                _, name, frac = item
-                if name != stage:
-                    stage, stage_t0 = name, now
-                elif now - stage_t0 > stage_budget_s:
-                    raise StageBudgetExceeded(f"stage {stage!r} exceeded its budget of {stage_budget_s:g} s")
-                if on_progress is not None:
-                    on_progress(name, frac)
-            elif kind == "result":
-                return item[1]
-            else:
-                _, exc, tb = item
-                if not isinstance(exc, DropzoneError):
-                    log.error("worker raised:\n%s", tb)
-                    raise WorkerCrashed(f"{type(exc).__name__}: {exc}") from exc
-                raise exc
-    finally:
-        if proc.is_alive():
-            proc.terminate()
-        await loop.run_in_executor(None, proc.join, 2.0)
-        if proc.is_alive():
-            proc.kill()
-        q.close()
+        await worker.start()
+    except BaseException:
+        await worker.close()
+        raise
+    return await worker.result(on_progress, stage_budget_s, poll_s)

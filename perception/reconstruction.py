@@ -10,8 +10,10 @@ The registry checks the common contract: at least 3 registered frames, else
 from __future__ import annotations
 
 import importlib
+import inspect
 import logging
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -46,13 +48,19 @@ def _resolve(backend: str) -> Callable[..., Reconstruction]:
 
 
 def reconstruct(frames: Sequence[Frame], camera: CameraModel, backend: str = "classical",
-                config: ReconstructionConfig | None = None, progress: Progress | None = None) -> Reconstruction:
-    """Reconstruct ``frames`` with the named backend (poses at arbitrary scale unless ``metric``)."""
+                config: ReconstructionConfig | None = None, progress: Progress | None = None,
+                cache_dir: Path | None = None) -> Reconstruction:
+    """Reconstruct ``frames`` with the named backend (poses at arbitrary scale unless ``metric``).
+
+    ``cache_dir``: where a backend that caches per-frame work (``classical``) keeps it; a backend
+    without a cache ignores it.
+    """
     fn = _resolve(backend)
+    extra = {"cache": cache_dir} if cache_dir is not None and "cache" in inspect.signature(fn).parameters else {}
     frames = frames if isinstance(frames, Sequence) else list(frames)  # a lazy sequence stays lazy
     if len(frames) < MIN_REGISTERED:
         raise ReconstructionFailed(f"{len(frames)} frames given; reconstruction needs at least {MIN_REGISTERED}")
-    recon = fn(frames, camera, config or ReconstructionConfig.model_validate({"backend": backend}), progress)
+    recon = fn(frames, camera, config or ReconstructionConfig.model_validate({"backend": backend}), progress, **extra)
     reg = np.asarray(recon.registered, bool)
     missing = [int(i) for i in np.asarray(recon.frame_indices)[~reg]]
     if reg.sum() < MIN_REGISTERED:

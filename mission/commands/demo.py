@@ -202,6 +202,16 @@ def _summary(report: dict[str, Any], info: dict[str, Any], out_dir: Path, wall_s
         f = info["flight"]
         lines.append(f"flight (sim)    : {'completed' if f['completed'] else 'NOT completed'} in {f['flight_s']} s, "
                      f"{f['reached']} items reached, mode {f['mode']}")
+    lat = (info.get("daemon") or {}).get("latency") or {}
+    if lat:
+        lines.append(f"latency         : last frame -> verified upload {lat['last_frame_to_verified_upload_s']:.1f} s "
+                     f"(to the plan {lat['last_frame_to_plan_s']:.1f} s, upload {lat['upload_s']:.1f} s)")
+    lv = report.get("live") or {}
+    if lv:
+        lines.append(f"live worker     : {lv.get('mode')}" + (
+            f", {lv.get('frames')} frames / {lv.get('pairs')} pairs during the capture, {lv.get('behind')} behind at "
+            "its end" if "frames" in lv else "") + (f" ({lv['reason']})" if lv.get("reason") else "")
+            + (f" ({lv['error']})" if lv.get("error") else ""))
     lines.append("timings (s)     : " + ", ".join(f"{k} {v:.2f}" for k, v in (report.get("timings_s") or {}).items()))
     lines.append(f"demo wall time  : {wall_s:.1f} s")
     lines.append(f"report          : {(out_dir / 'report.html').resolve()}")
@@ -245,6 +255,8 @@ def run(args: argparse.Namespace) -> int:
         latest.unlink()
     latest.symlink_to(out_dir.resolve(), target_is_directory=True)
     report = json.loads((out_dir / "report.json").read_text())
-    (out / "demo.json").write_text(json.dumps({"info": info, "out": str(out_dir)}, indent=2, default=str))
+    latency = ((info.get("daemon") or {}).get("latency") or {}).get("last_frame_to_verified_upload_s")
+    (out / "demo.json").write_text(json.dumps({"info": info, "out": str(out_dir),
+                                               "last_frame_to_verified_upload_s": latency}, indent=2, default=str))
     say(_summary(report, info, out_dir, time.perf_counter() - t0, live))
     return 0

@@ -20,10 +20,12 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
 
+from perception.backends.classical.cache import ReconstructionCache, frame_digest
 from perception.backends.classical.confidence import ConfidenceParams, combine_confidence, consistency
 from perception.backends.classical.dense import SweepParams, SweepResult, choose_neighbours, plane_sweep
 from perception.backends.classical.features import Features, extract_features, match_pair, select_pairs, to_gray
@@ -34,7 +36,8 @@ from perception.config import ReconstructionConfig
 from perception.errors import InputError, ReconstructionFailed
 from perception.types import CameraModel, Frame, Reconstruction
 
-__all__ = ["ClassicalParams", "reconstruct_classical"]
+__all__ = ["ClassicalParams", "reconstruct_classical", "frame_features", "pair_geometry", "open_cache",
+           "working_camera"]
 
 log = logging.getLogger("perception.backends.classical")
 
@@ -74,33 +77,96 @@ def _check_frame(f: Frame, camera: CameraModel) -> None:
         raise InputError(f"frame {f.index}: size {w}x{h} differs from the camera's {camera.width}x{camera.height}")
 
 
+def working_camera(camera: CameraModel, config: ReconstructionConfig) -> CameraModel:
+    """``camera`` scaled to the working width features are extracted at."""
+    return camera.scaled(*_working_size(camera, config.working_width))
+
+
+def open_cache(cache_dir: Path, camera: CameraModel, config: ReconstructionConfig,
+               params: ClassicalParams) -> ReconstructionCache:
+    """The feature/pair cache under ``cache_dir`` for these settings (see :mod:`.cache`)."""
+    cam_w = working_camera(camera, config)
+    return ReconstructionCache(cache_dir, {
+        "size": [cam_w.width, cam_w.height], "K": np.round(cam_w.K, 9).tolist(), "max_features": params.max_features,
+        "ratio": params.ratio, "verify_px": params.verify_px, "min_pair_inliers": params.min_pair_inliers})
+
+
+FrameFeatures = tuple[int, str, Features]  # bundle index, pixel digest, features
+
+
+def frame_features(f: Frame, camera: CameraModel, config: ReconstructionConfig, params: ClassicalParams,
+                   cache: ReconstructionCache | None = None) -> FrameFeatures:
+    """Features of one frame, from ``cache`` when it holds them (stored there when computed)."""
+    _check_frame(f, camera)
+    cam_w = working_camera(camera, config)
+    digest = frame_digest(f.image) if cache is not None else ""
+    if cache is not None:
+        hit = cache.get_features(f.index, digest, (cam_w.height, cam_w.width))
+        if hit is not None:
+            return f.index, digest, hit
+    ft = extract_features(to_gray(f.image, cam_w.width, cam_w.height), params.max_features)
+    if cache is not None:
+        cache.put_features(f.index, digest, ft)
+    return f.index, digest, ft
+
+
+def pair_geometry(i: int, j: int, a: FrameFeatures, b: FrameFeatures, K: np.ndarray, params: ClassicalParams,
+                  cache: ReconstructionCache | None = None) -> PairGeometry | None:
+    """Matches of frames ``a`` (at position i) and ``b`` (j), verified; from ``cache`` when it holds them."""
+    fa, fb = a[2], b[2]
+    if cache is not None:
+        found, g = cache.get_pair(a[:2], b[:2], (i, j), (len(fa), len(fb)))
+        if found:
+            return g
+    m = match_pair(fa, fb, params.ratio)
+    g = verify_pair(i, j, fa.xy, fb.xy, m, K, thr_px=params.verify_px, min_inliers=params.min_pair_inliers)
+    if cache is not None:
+        cache.put_pair(a[:2], b[:2], g)
+    return g
+
+
 def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: ReconstructionConfig | None = None,
-                          progress: Progress | None = None, params: ClassicalParams | None = None) -> Reconstruction:
-    """Poses, depth and confidence of ``frames`` taken by ``camera`` (see module docstring)."""
+                          progress: Progress | None = None, params: ClassicalParams | None = None,
+                          cache: ReconstructionCache | Path | None = None) -> Reconstruction:
+    """Poses, depth and confidence of ``frames`` taken by ``camera`` (see module docstring).
+
+    With ``cache`` (a folder or an open cache) the features and verified pairs are looked up there first (what the live
+    worker computed while capturing) and stored there when computed; the result is the same.
+    """
     cfg = config or ReconstructionConfig.model_validate({})
     prm = params or ClassicalParams()
     say = progress or (lambda f, m: None)
     n = len(frames)
     if n == 0:
         raise ReconstructionFailed("no frames to reconstruct (need at least 3)")
-    ww, wh = _working_size(camera, cfg.working_width)
-    cam_w = camera.scaled(ww, wh)
+    cam_w = working_camera(camera, cfg)
+    ww, wh = cam_w.width, cam_w.height
     K = cam_w.K
+    if cache is not None and not isinstance(cache, ReconstructionCache):
+        cache = open_cache(Path(cache), camera, cfg, prm)
     t0 = time.perf_counter()
+    c0 = time.process_time()
+    phases: dict[str, tuple[float, float]] = {}
 
-    def load(k: int) -> tuple[int, Features]:
-        f = frames[k]  # a lazy sequence decodes the frame here: one image per worker in memory
-        _check_frame(f, camera)
-        return f.index, extract_features(to_gray(f.image, ww, wh), prm.max_features)
+    def phase(name: str) -> None:
+        """Wall and process CPU seconds since the previous phase (logged at the end)."""
+        w, c = time.perf_counter() - t0, time.process_time() - c0
+        phases[name] = (w - sum(v[0] for v in phases.values()), c - sum(v[1] for v in phases.values()))
+
+    def load(k: int) -> FrameFeatures:
+        # a lazy sequence decodes the frame here: one image per worker in memory
+        return frame_features(frames[k], camera, cfg, prm, cache)
 
     # OpenCV and BLAS release the GIL: two worker threads keep both cores busy.
     indices: list[int] = []
     with ThreadPoolExecutor(max_workers=prm.threads) as pool:
-        feats: list[Features] = []
-        for k, (index, ft) in enumerate(pool.map(load, range(n))):
-            indices.append(index)
-            feats.append(ft)
+        loaded: list[FrameFeatures] = []
+        for k, ff in enumerate(pool.map(load, range(n))):
+            indices.append(ff[0])
+            loaded.append(ff)
             say(0.15 * (k + 1) / n, f"features {k + 1}/{n}")
+    feats = [ff[2] for ff in loaded]
+    phase("features")
     usable = np.array([len(ft) >= prm.min_features for ft in feats])
     log.info("features: %s per frame (%.1f s)", [len(ft) for ft in feats], time.perf_counter() - t0)
 
@@ -108,10 +174,7 @@ def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: 
              if usable[i] and usable[j]]
 
     def match(ij: tuple[int, int]) -> PairGeometry | None:
-        i, j = ij
-        m = match_pair(feats[i], feats[j], prm.ratio)
-        return verify_pair(i, j, feats[i].xy, feats[j].xy, m, K, thr_px=prm.verify_px,
-                           min_inliers=prm.min_pair_inliers)
+        return pair_geometry(ij[0], ij[1], loaded[ij[0]], loaded[ij[1]], K, prm, cache)
 
     verified: list[PairGeometry] = []
     with ThreadPoolExecutor(max_workers=prm.threads) as pool:
@@ -124,6 +187,7 @@ def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: 
     log.info("pairs: %d verified of %d (%d homography-dominant) (%.1f s)", len(verified), len(pairs), n_h,
              time.perf_counter() - t0)
 
+    phase("matching")
     tracks = build_tracks([len(ft) for ft in feats], {(g.i, g.j): g.matches for g in verified},
                           [ft.xy for ft in feats])
     state, gauge = register_incremental(n, K, tracks, verified, prm.registration,
@@ -135,6 +199,7 @@ def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: 
                   f"{len(verified)} of {len(pairs)} pairs verified")
         raise ReconstructionFailed(f"only {n_reg} of {n} frames registered (need 3): {reason}; "
                                    f"unregistered frame indices {bad}")
+    phase("registration")
     log.info("registered %d/%d frames, BA RMS %.2f px (%.1f s)", n_reg, n, state.ba_rms_px, time.perf_counter() - t0)
 
     # Scale: median sparse depth in the gauge camera = 1.
@@ -193,6 +258,7 @@ def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: 
             say(0.6 + 0.3 * (k + 1) / len(reg_idx), f"depth {k + 1}/{len(reg_idx)}")
 
     conf_w = np.zeros_like(depth_w)
+    phase("depth")
     for r, (res, nb) in stats.items():
         others = [(depth_w[c], state.R[c], state.t[c]) for c in nb]
         agree, checked = consistency(depth_w[r], Kd, state.R[r], state.t[r], others, prm.confidence.rel_tol)
@@ -208,7 +274,10 @@ def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: 
     T_wc[:, :3, 3] = centres
     T_wc[~state.registered] = np.eye(4)
     say(1.0, f"registered {n_reg}/{n}")
-    log.info("classical reconstruction done in %.1f s", time.perf_counter() - t0)
+    phase("confidence")
+    log.info("classical reconstruction done in %.1f s (wall/CPU s: %s)%s", time.perf_counter() - t0,
+             ", ".join(f"{k} {w:.1f}/{c:.1f}" for k, (w, c) in phases.items()),
+             f"; cache {cache.stats.to_report()}" if cache is not None else "")
     return Reconstruction(
         T_wc=T_wc, K=np.repeat(Kd[None], n, axis=0), depth=depth_w, depth_conf=conf_w,
         frame_indices=np.array(indices, dtype=np.int64), registered=state.registered.copy(),

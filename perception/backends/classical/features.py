@@ -15,16 +15,19 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["Features", "extract_features", "select_pairs", "match_pair", "to_gray"]
+__all__ = ["Features", "extract_features", "root_sift", "pair_gaps", "select_pairs", "match_pair", "to_gray"]
 
 
 @dataclass(frozen=True)
 class Features:
-    """One image's keypoints ``xy`` (M, 2) float32 working pixels and ``desc`` (M, 128) float32."""
+    """One image's keypoints ``xy`` (M, 2) float32 working pixels and ``desc`` (M, 128) float32
+    RootSIFT; ``sift`` (M, 128) the raw SIFT descriptor it came from (OpenCV's are whole numbers
+    0..255, so the cache stores them as uint8 and :func:`root_sift` gives ``desc`` back bit for bit)."""
 
     xy: np.ndarray
     desc: np.ndarray
     gray: np.ndarray  # (h, w) uint8 working image, kept for dense stereo
+    sift: np.ndarray
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -41,21 +44,35 @@ def to_gray(image_rgb: np.ndarray, width: int, height: int) -> np.ndarray:
 def extract_features(gray: np.ndarray, max_features: int, contrast_threshold: float = 0.02) -> Features:
     """RootSIFT descriptors (Arandjelović & Zisserman 2012) of the strongest ``max_features``."""
     sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast_threshold)  # type: ignore[attr-defined]
-    kps, desc = sift.detectAndCompute(gray, None)
-    if desc is None or len(kps) == 0:
-        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), gray)
-    desc = desc.astype(np.float32)
-    desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
-    desc = np.sqrt(desc)
+    kps, raw = sift.detectAndCompute(gray, None)
+    if raw is None or len(kps) == 0:
+        empty = np.zeros((0, 128), np.float32)
+        return Features(np.zeros((0, 2), np.float32), empty, gray, empty)
     xy = np.array([k.pt for k in kps], dtype=np.float32)
-    return Features(xy, desc, gray)
+    return Features(xy, root_sift(raw), gray, raw)
+
+
+def root_sift(raw: np.ndarray) -> np.ndarray:
+    """RootSIFT (M, 128) float32 of raw SIFT descriptors (M, 128): L1-normalise, then square root."""
+    desc = raw.astype(np.float32)
+    desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)
+    return np.sqrt(desc)
+
+
+def pair_gaps(window: int, strides: Iterable[int]) -> set[int]:
+    """Frame gaps ``j - i`` matched in a survey longer than ``all_pairs_up_to``: the window and the strides.
+
+    They depend on the gap only, so the live worker can match each frame with the earlier ones as
+    it arrives, before the survey's length is known.
+    """
+    return set(range(1, window + 1)) | {int(s) for s in strides if s >= 1}
 
 
 def select_pairs(n: int, window: int, strides: Iterable[int], all_pairs_up_to: int) -> list[tuple[int, int]]:
     """Index pairs (i, j), i < j: all pairs when ``n ≤ all_pairs_up_to``, else window ∪ strides."""
     if n <= all_pairs_up_to:
         return [(i, j) for i in range(n) for j in range(i + 1, n)]
-    gaps = set(range(1, window + 1)) | {int(s) for s in strides if s >= 1}
+    gaps = pair_gaps(window, strides)
     return sorted({(i, i + g) for g in gaps for i in range(n - g)})
 
 

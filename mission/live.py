@@ -1,0 +1,171 @@
+"""Process while capturing: the daemon's live worker (:func:`live_survey`, in the worker process)
+and the daemon's side of it (:func:`collect`).
+
+:func:`live_survey` is started with the capture.  Until ``go`` is set (the capture has ended) it
+watches the bundle being written (``frames.csv`` lists a frame only once its image and the
+odometry covering it are on disk, see :class:`mission.capture.SurveyRecorder`) and hands each new
+frame to :class:`perception.backends.classical.live.LiveMatcher`, which stores features and
+verified pairs in ``OUT/cache/`` — the cache :func:`mission.pipeline.run_survey` reads.  Then it
+runs :func:`~mission.pipeline.run_survey` itself, in the same warm process (modules imported
+during the capture).  ``dropzone survey`` runs the same ``run_survey`` with an empty cache: the
+result is the same, only later.
+
+The live part can only save time, never change a result: it reads committed frames, writes
+cache entries atomically, and whatever it did not get to (it fell behind, a frame would not
+read, it raised) the batch run computes.  A failure is logged and reported in
+``report.json["live"]``; the daemon falls back to a fresh batch worker when this process dies.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from perception.config import Config
+
+__all__ = ["live_survey", "collect", "CACHE_DIRNAME", "LIVE_BACKENDS"]
+
+log = logging.getLogger("dropzone.live")
+
+#: The cache folder inside a survey's output folder.
+CACHE_DIRNAME = "cache"
+#: Reconstruction backends with per-frame work to do while capturing.
+LIVE_BACKENDS = ("classical",)
+
+
+class _Watcher:
+    """New rows of a bundle's ``frames.csv`` (frames are decoded one at a time, when processed)."""
+
+    def __init__(self, bundle_dir: Path) -> None:
+        self.root = Path(bundle_dir)
+        self.listed = 0
+        self.camera: Any = None
+        self._mtime = 0.0
+
+    def new_records(self) -> list[Any]:
+        from perception.bundle import read_camera, read_frames_csv
+
+        csv = self.root / "frames.csv"
+        try:
+            mtime = csv.stat().st_mtime_ns
+        except FileNotFoundError:
+            return []
+        if mtime == self._mtime:
+            return []
+        self._mtime = mtime
+        rows = read_frames_csv(csv)
+        if self.camera is None:
+            self.camera = read_camera(self.root / "camera.json")
+        new, self.listed = rows[self.listed:], len(rows)
+        return new
+
+    def load(self, rec: Any) -> Any:
+        from perception.bundle import load_image
+        from perception.types import Frame
+
+        path = self.root / rec.file
+        return Frame(rec.index, rec.t, load_image(path, (self.camera.width, self.camera.height)), path)
+
+
+def _warm_imports() -> None:
+    """Import what the batch stages need while the vehicle is still flying (torch alone takes seconds)."""
+    import perception.segmentation.classical  # noqa: F401
+    import planner.landing  # noqa: F401
+
+
+def _watch(bundle_dir: Path, out_dir: Path, config: Config, go: Any, status: dict[str, Any], poll_s: float) -> None:
+    """Feed new frames to the live matcher until ``go`` is set; ``status`` counts what was done."""
+    from perception.backends.classical.live import LiveMatcher
+
+    watcher = _Watcher(bundle_dir)
+    matcher: LiveMatcher | None = None
+    warm = False
+    while not go.is_set():
+        records = watcher.new_records()
+        if not records:
+            if not warm:
+                _warm_imports()
+                warm = True
+                continue
+            go.wait(poll_s)
+            continue
+        for rec in records:
+            if go.is_set():
+                break  # the batch run takes the rest, on every core
+            frame = watcher.load(rec)
+            if matcher is None:
+                matcher = LiveMatcher(watcher.camera, out_dir / CACHE_DIRNAME, config.reconstruction)
+            t0 = time.perf_counter()
+            step = matcher.add(frame)
+            status["frames"] += 1
+            status["pairs"] += step.pairs_tried
+            status["busy_s"] = round(status["busy_s"] + time.perf_counter() - t0, 3)
+    watcher.new_records()
+    status["behind"] = watcher.listed - status["frames"]
+
+
+def live_survey(bundle_dir: str | Path, out_dir: str | Path, config: Config, oracle: str | None = None,
+                progress: Callable[[str, float], None] | None = None, go: Any = None,
+                poll_s: float = 0.05, **survey_kwargs: Any) -> Any:
+    """Per-frame work while ``go`` (a multiprocessing Event) is unset, then :func:`run_survey`.
+
+    Returns the :class:`~mission.pipeline.SurveyResult`; ``report["live"]`` says what the live
+    part did (``frames``, ``pairs``, ``busy_s``, ``behind`` at the end of capture, ``error``).
+    """
+    from mission.pipeline import run_survey
+
+    bundle_dir, out_dir = Path(bundle_dir), Path(out_dir)
+    status: dict[str, Any] = {"mode": "live", "frames": 0, "pairs": 0, "busy_s": 0.0, "behind": 0}
+    if go is None:
+        raise ValueError("live_survey needs the go event")  # a programming error, not bad input
+    if config.reconstruction.backend not in LIVE_BACKENDS or oracle in ("geometry", "all"):
+        status["mode"] = f"batch (no per-frame work for reconstruction {config.reconstruction.backend!r}" \
+                         f"{' / oracle ' + oracle if oracle else ''})"
+        go.wait()
+    else:
+        try:
+            _watch(bundle_dir, out_dir, config, go, status, poll_s)
+        except Exception as exc:  # noqa: BLE001 - the batch run computes what the live part did not
+            log.warning("live worker stopped after %d frames: %s: %s; the batch run does the rest",
+                        status["frames"], type(exc).__name__, exc, exc_info=True)
+            status["error"] = f"{type(exc).__name__}: {exc}"
+            status["mode"] = "batch after live failure"
+            go.wait()
+    return run_survey(bundle_dir, out_dir, config, oracle=oracle, progress=progress,  # type: ignore[arg-type]
+                      live=status, **survey_kwargs)
+
+
+async def collect(live: Any, pipeline: Callable[..., Any], args: tuple, kwargs: dict[str, Any], *,
+                  on_progress: Callable[[str, float], None] | None = None, stage_budget_s: float = 300.0,
+                  ) -> tuple[Any, dict[str, Any]]:
+    """Parent side: release the live worker (a :class:`mission.worker.Worker` running
+    :func:`live_survey` with ``args``/``kwargs``, or None) and return ``(result, live report)``.
+
+    When it is gone (crashed, killed, out of memory) or dies before its result, ``pipeline(*args,
+    **kwargs, live=...)`` runs in a fresh batch worker over the bundle on disk — every committed
+    frame is there, and the cache entries it left are whole files (atomic writes), so the result
+    is the one a batch run gives.  The live report then says ``mode: batch`` and why.
+    """
+    from mission.worker import WorkerCrashed, run_in_worker
+
+    reason = "live processing off"
+    if live is not None and not live.alive:
+        reason = f"live worker exited with code {live.exitcode} during the capture"
+    elif live is not None:
+        live.release()
+        try:
+            result = await live.result(on_progress, stage_budget_s)
+        except WorkerCrashed as exc:
+            reason = f"live worker failed: {exc}"
+        else:
+            return result, dict(result.report.get("live") or {})
+    if live is not None:
+        await live.close()
+        log.warning("%s: processing the bundle in a fresh batch worker", reason)
+    report = {"mode": "batch", "reason": reason}
+    result = await run_in_worker(pipeline, args, {**kwargs, "live": report}, on_progress=on_progress,
+                                 stage_budget_s=stage_budget_s)
+    return result, report

@@ -1,0 +1,149 @@
+"""On-disk cache of the classical backend's per-frame and per-pair work.
+
+The live worker (``mission/live.py``) extracts features and verifies pairs while the survey is
+being captured and stores them here; the batch run (:func:`reconstruct_classical`) looks each one
+up before computing it, and stores what it computes, so both run one code path and a survey
+re-run into the same output folder reuses the work too.
+
+Entries are keyed by the frame's bundle index *and* a digest of its pixels (a re-captured or
+edited frame never hits a stale entry), under a folder named by a digest of every setting the
+result depends on (working size and intrinsics, feature count, ratio, verification thresholds,
+the OpenCV version and :data:`CACHE_VERSION`).  Files are written atomically; an unreadable or
+inconsistent entry is a miss, never an error.  Raw SIFT descriptors are stored as uint8 (OpenCV's
+are whole numbers), so a hit gives the same arrays a computation gives, bit for bit.
+
+Disk: per frame its keypoints, raw descriptors and working grey image (~0.6 MB at 3000 features
+and 640x480), per verified pair its inlier matches (~20 kB).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import threading
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from perception import atomic
+from perception.backends.classical.features import Features, root_sift
+from perception.backends.classical.pair_geometry import PairGeometry
+
+__all__ = ["CACHE_VERSION", "CacheStats", "ReconstructionCache", "frame_digest"]
+
+log = logging.getLogger("perception.backends.classical")
+
+CACHE_VERSION = 1
+
+
+def frame_digest(image: np.ndarray) -> str:
+    """16 hex digits of SHA-1 over an image's shape, dtype and pixels."""
+    h = hashlib.sha1(f"{image.shape}{image.dtype}".encode())
+    h.update(np.ascontiguousarray(image).data)
+    return h.hexdigest()[:16]
+
+
+@dataclass
+class CacheStats:
+    """Hits and misses of one run, for the report."""
+
+    feature_hits: int = 0
+    feature_misses: int = 0
+    pair_hits: int = 0
+    pair_misses: int = 0
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def count(self, name: str) -> None:
+        with self._lock:
+            setattr(self, name, getattr(self, name) + 1)
+
+    def to_report(self) -> dict[str, int]:
+        return {"feature_hits": self.feature_hits, "feature_misses": self.feature_misses,
+                "pair_hits": self.pair_hits, "pair_misses": self.pair_misses}
+
+
+class ReconstructionCache:
+    """Features and pair geometry of one survey under ``root/<settings digest>/``."""
+
+    def __init__(self, root: Path, settings: dict[str, object]) -> None:
+        key = hashlib.sha1(json.dumps({"version": CACHE_VERSION, "opencv": cv2.__version__, **settings},
+                                      sort_keys=True, default=str).encode()).hexdigest()[:12]
+        self.dir = Path(root) / key
+        self.stats = CacheStats()
+
+    # ------------------------------------------------------------ features
+
+    def _feature_path(self, index: int, digest: str) -> Path:
+        return self.dir / "features" / f"{index:06d}-{digest}.npz"
+
+    def get_features(self, index: int, digest: str, gray_shape: tuple[int, int]) -> Features | None:
+        """The cached features of frame ``index`` with pixels ``digest``, or None."""
+        path = self._feature_path(index, digest)
+        if not path.exists():
+            self.stats.count("feature_misses")
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                xy, sift, gray = z["xy"], z["sift"], z["gray"]
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            log.warning("feature cache %s unreadable (%s): recomputing", path, exc)
+            self.stats.count("feature_misses")
+            return None
+        if xy.ndim != 2 or xy.shape[1] != 2 or sift.shape != (len(xy), 128) or gray.shape != gray_shape:
+            log.warning("feature cache %s inconsistent: recomputing", path)
+            self.stats.count("feature_misses")
+            return None
+        self.stats.count("feature_hits")
+        return Features(xy, root_sift(sift), gray, sift)
+
+    def put_features(self, index: int, digest: str, ft: Features) -> None:
+        raw = ft.sift
+        exact = raw.size == 0 or (raw.min() >= 0 and raw.max() <= 255 and np.array_equal(raw, np.round(raw)))
+        atomic.write_npz(self._feature_path(index, digest), False, xy=ft.xy,
+                         sift=raw.astype(np.uint8) if exact else raw.astype(np.float32), gray=ft.gray)
+
+    # ------------------------------------------------------------ pairs
+
+    def _pair_path(self, a: tuple[int, str], b: tuple[int, str]) -> Path:
+        return self.dir / "pairs" / f"{a[0]:06d}-{b[0]:06d}-{a[1]}-{b[1]}.npz"
+
+    def get_pair(self, a: tuple[int, str], b: tuple[int, str], pos: tuple[int, int],
+                 n_features: tuple[int, int]) -> tuple[bool, PairGeometry | None]:
+        """``(found, geometry)`` of frames ``a`` and ``b`` (bundle index, digest); ``geometry`` None
+        when the pair was computed and did not verify.  ``pos`` are the positions the caller numbers
+        the frames by (PairGeometry.i/j), ``n_features`` their feature counts (a bound check)."""
+        path = self._pair_path(a, b)
+        if not path.exists():
+            self.stats.count("pair_misses")
+            return False, None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if not bool(z["ok"]):
+                    self.stats.count("pair_hits")
+                    return True, None
+                m = z["matches"].astype(np.int64)
+                g = PairGeometry(pos[0], pos[1], m, str(z["model"]), z["R"], z["t"], float(z["gric_E"]),
+                                 float(z["gric_H"]), float(z["angle"]))
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            log.warning("pair cache %s unreadable (%s): recomputing", path, exc)
+            self.stats.count("pair_misses")
+            return False, None
+        if m.ndim != 2 or m.shape[1] != 2 or (len(m) and (m.min() < 0 or m[:, 0].max() >= n_features[0]
+                                                           or m[:, 1].max() >= n_features[1])):
+            log.warning("pair cache %s inconsistent: recomputing", path)
+            self.stats.count("pair_misses")
+            return False, None
+        self.stats.count("pair_hits")
+        return True, g
+
+    def put_pair(self, a: tuple[int, str], b: tuple[int, str], g: PairGeometry | None) -> None:
+        path = self._pair_path(a, b)
+        if g is None:
+            atomic.write_npz(path, False, ok=np.bool_(False))
+            return
+        atomic.write_npz(path, False, ok=np.bool_(True), matches=g.matches.astype(np.int32), model=np.str_(g.model),
+                         R=g.R, t=g.t, gric_E=g.gric_E, gric_H=g.gric_H, angle=g.median_angle_deg)

@@ -1,0 +1,118 @@
+"""Process while capturing: the live worker's cache gives the batch result, and a killed worker falls back."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mission.live import CACHE_DIRNAME, collect, live_survey
+from mission.pipeline import run_survey
+from mission.worker import Worker
+from perception.backends.classical.backend import ClassicalParams, frame_features, open_cache, reconstruct_classical
+from perception.backends.classical.live import LiveMatcher
+from perception.bundle import BundleWriter, SurveyMeta
+from perception.config import Config, ReconstructionConfig
+from perception.groundtruth import read_poses_csv
+from tests.recon_synth import make_tiny_scene
+
+CFG = ReconstructionConfig(working_width=320)
+#: a survey "longer" than all_pairs_up_to, so every pair the batch run matches is one the live worker matches
+PRM = ClassicalParams(all_pairs_up_to=4)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_tiny_scene(n_frames=8)
+
+
+def _same(a, b) -> None:
+    for name in ("T_wc", "K", "depth", "depth_conf", "frame_indices", "registered"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_streamed_features_and_pairs_give_the_batch_reconstruction(scene, tmp_path):
+    batch = reconstruct_classical(scene.frames, scene.camera, CFG, params=PRM)
+    live = LiveMatcher(scene.camera, tmp_path, CFG, PRM)
+    steps = [live.add(f) for f in scene.frames]
+    assert [s.position for s in steps] == list(range(8))
+    assert sum(s.pairs_tried for s in steps) == 4 * 8 - 10  # gaps 1..4 among 8 frames
+    cache = open_cache(tmp_path, scene.camera, CFG, PRM)
+    cached = reconstruct_classical(scene.frames, scene.camera, CFG, params=PRM, cache=cache)
+    assert cache.stats.to_report() == {"feature_hits": 8, "feature_misses": 0, "pair_hits": 22, "pair_misses": 0}
+    _same(batch, cached)
+
+
+def test_other_settings_and_damaged_entries_miss(scene, tmp_path):
+    f = scene.frames[0]
+    cache = open_cache(tmp_path, scene.camera, CFG, PRM)
+    ref = frame_features(f, scene.camera, CFG, PRM, cache)
+    other = open_cache(tmp_path, scene.camera, ReconstructionConfig(working_width=160), PRM)
+    assert other.dir != cache.dir
+    for entry in (cache.dir / "features").glob("*.npz"):
+        entry.write_bytes(b"not an npz")
+    again = frame_features(f, scene.camera, CFG, PRM, cache)
+    assert cache.stats.feature_misses == 2 and cache.stats.feature_hits == 0
+    np.testing.assert_array_equal(again[2].desc, ref[2].desc)
+    # an edited frame (same index, other pixels) never reads the old entry
+    edited = replace(f, image=np.ascontiguousarray(f.image[:, ::-1]))
+    assert frame_features(edited, scene.camera, CFG, PRM, cache)[1] != ref[1]
+
+
+def _write_bundle(root: Path, scene) -> Path:
+    with BundleWriter(root, scene.camera, SurveyMeta(created="2026-01-01T00:00:00+00:00")) as w:
+        for k in range(10 * len(scene.frames) + 1):
+            t = 0.05 * k
+            w.add_odometry(t, (t, 0.0, 20.0), (1.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0))
+        for i, f in enumerate(scene.frames):
+            w.add_frame(f.image, 0.1 + 0.5 * i)
+    return root
+
+
+async def test_killed_live_worker_falls_back_to_batch_with_the_same_result(scene, tmp_path):
+    bundle = _write_bundle(tmp_path / "survey", scene)
+    cfg = Config(reconstruction=CFG)
+    ref = run_survey(bundle, tmp_path / "ref", cfg, stop_after="reconstruct")
+    out = tmp_path / "out"
+    kwargs = {"stop_after": "reconstruct"}
+    live = await Worker(live_survey, (bundle, out, cfg), kwargs, gated=True).start()
+    try:
+        t0 = time.monotonic()  # let it cache a frame or more, then kill it mid-capture
+        while not any((out / CACHE_DIRNAME).glob("*/features/*.npz")) and time.monotonic() - t0 < 120:
+            await asyncio.sleep(0.1)
+        os.kill(live.pid, signal.SIGKILL)
+        while live.alive:
+            await asyncio.sleep(0.05)
+        result, report = await collect(live, run_survey, (bundle, out, cfg), kwargs)
+    finally:
+        await live.close()
+    assert report["mode"] == "batch" and "exited with code -9" in report["reason"]
+    assert result.report["live"] == report
+    assert result.report["cache"]["before"]["features"] >= 1
+    for name in ("poses_unscaled.csv",):
+        i_ref, T_ref = read_poses_csv(ref.out_dir / name)
+        i_out, T_out = read_poses_csv(out / name)
+        np.testing.assert_array_equal(i_ref, i_out)
+        np.testing.assert_array_equal(T_ref, T_out)
+
+
+async def test_live_worker_released_after_capture_reports_its_work(scene, tmp_path):
+    bundle = _write_bundle(tmp_path / "survey", scene)
+    cfg = Config(reconstruction=CFG)
+    out = tmp_path / "out"
+    live = await Worker(live_survey, (bundle, out, cfg), {"stop_after": "reconstruct"}, gated=True).start()
+    t0 = time.monotonic()
+    while len(list((out / CACHE_DIRNAME).glob("*/features/*.npz"))) < 8 and time.monotonic() - t0 < 180:
+        await asyncio.sleep(0.2)
+    result, report = await collect(live, run_survey, (bundle, out, cfg), {"stop_after": "reconstruct"})
+    assert report["mode"] == "live" and report["frames"] == 8 and report["behind"] == 0
+    before, after = result.report["cache"]["before"], result.report["cache"]["after"]
+    # 8 frames <= all_pairs_up_to: the batch run matches all 28 pairs, the live worker had the 22 of gaps 1-4
+    assert before == {"features": 8, "pairs": 22} and after == {"features": 8, "pairs": 28}
+    assert result.report["reconstruction"]["registered_frames"] == 8
