@@ -86,7 +86,7 @@ def _watch(bundle_dir: Path, out_dir: Path, config: Config, go: Any, status: dic
     while not go.is_set():
         records = watcher.new_records()
         if not records:
-            if not warm:
+            if not warm and status["frames"]:  # idle, frames first: import what the batch stages need
                 _warm_imports()
                 warm = True
                 continue

@@ -91,40 +91,45 @@ def bundle_adjust(rvec: np.ndarray, t: np.ndarray, points: np.ndarray, cam_idx: 
         uv = np.stack([f * fx * Xc[:, 0] / z + cx, f * fy * Xc[:, 1] / z + cy], axis=1)
         return (uv - xy).ravel()
 
+    # The Jacobian's sparsity is fixed: its (row, col) pattern and the CSR order of its entries are
+    # computed once, so each evaluation only fills the values (no COO sort per iteration).
     rows_u, rows_v = 2 * np.arange(m), 2 * np.arange(m) + 1
+    rows, cols = [], []
+    for r_idx in (rows_u, rows_v):
+        ro = r_idx[obs_has]
+        for k in range(3):
+            rows += [ro, ro, r_idx]
+            cols += [6 * slot[obs_has] + k, 6 * slot[obs_has] + 3 + k, n_c + 3 * pt_idx + k]
+    if refine_focal:
+        rows += [rows_u, rows_v]
+        cols += [np.full(m, n_params - 1), np.full(m, n_params - 1)]
+    rows_a, cols_a = np.concatenate(rows), np.concatenate(cols)
+    pattern = csr_matrix((np.arange(1, len(rows_a) + 1, dtype=np.float64), (rows_a, cols_a)), shape=(2 * m, n_params))
+    order = pattern.data.astype(np.int64) - 1  # CSR slot -> entry in the concatenated value list
+    indices, indptr = pattern.indices.copy(), pattern.indptr.copy()
 
     def jac(x: np.ndarray) -> csr_matrix:
         Rm, RX, Xc, f = camera_points(x)
         z = np.where(np.abs(Xc[:, 2]) < 1e-9, 1e-9, Xc[:, 2])
         iz = 1.0 / z
-        # dπ/dXc (M, 2, 3)
-        P = np.zeros((m, 2, 3))
-        P[:, 0, 0] = f * fx * iz
-        P[:, 0, 2] = -f * fx * Xc[:, 0] * iz**2
-        P[:, 1, 1] = f * fy * iz
-        P[:, 1, 2] = -f * fy * Xc[:, 1] * iz**2
-        J_pt = np.einsum("nij,njk->nik", P, Rm[cam_idx])  # (M, 2, 3)
-        skew = np.zeros((m, 3, 3))
-        skew[:, 0, 1], skew[:, 0, 2] = RX[:, 2], -RX[:, 1]
-        skew[:, 1, 0], skew[:, 1, 2] = -RX[:, 2], RX[:, 0]
-        skew[:, 2, 0], skew[:, 2, 1] = RX[:, 1], -RX[:, 0]
-        J_w = np.einsum("nij,njk->nik", P, skew)  # −[RX]× written out: d(RX)/dω = −[RX]×
-        rows, cols, vals = [], [], []
-        for r_idx, comp in ((rows_u, 0), (rows_v, 1)):
-            ro = r_idx[obs_has]
+        # dπ/dXc has four non-zeros per observation: row u = (a, 0, b), row v = (0, c, d)
+        a, b = f * fx * iz, -f * fx * Xc[:, 0] * iz**2
+        c, d = f * fy * iz, -f * fy * Xc[:, 1] * iz**2
+        Rc = Rm[cam_idx]
+        # d(RX)/dω = −[RX]×, whose rows are (0, RX2, −RX1), (−RX2, 0, RX0), (RX1, −RX0, 0)
+        zero = np.zeros(m)
+        sk = ((zero, RX[:, 2], -RX[:, 1]), (-RX[:, 2], zero, RX[:, 0]), (RX[:, 1], -RX[:, 0], zero))
+        vals = []
+        for comp, (p0, row, p2) in enumerate(((a, 0, b), (c, 1, d))):
             for k in range(3):
-                rows += [ro, ro]
-                cols += [6 * slot[obs_has] + k, 6 * slot[obs_has] + 3 + k]
-                vals += [J_w[obs_has, comp, k], P[obs_has, comp, k]]
-                rows.append(r_idx)
-                cols.append(n_c + 3 * pt_idx + k)
-                vals.append(J_pt[:, comp, k])
+                j_w = p0 * sk[row][k] + p2 * sk[2][k]
+                j_t = p0 if k == row else (p2 if k == 2 else zero)
+                j_pt = p0 * Rc[:, row, k] + p2 * Rc[:, 2, k]
+                vals += [j_w[obs_has], j_t[obs_has], j_pt]
+            del comp
         if refine_focal:
-            rows += [rows_u, rows_v]
-            cols += [np.full(m, n_params - 1), np.full(m, n_params - 1)]
             vals += [fx * Xc[:, 0] * iz, fy * Xc[:, 1] * iz]
-        return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(2 * m, n_params))
+        return csr_matrix((np.concatenate(vals)[order], indices, indptr), shape=(2 * m, n_params))
 
     x0 = np.concatenate([np.hstack([np.zeros((len(free), 3)), t[free]]).ravel(), points.ravel(), [1.0] * n_f])
     res = least_squares(fun, x0, jac=jac, method="trf", loss="huber", f_scale=f_scale_px,
