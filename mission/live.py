@@ -113,7 +113,8 @@ def live_survey(bundle_dir: str | Path, out_dir: str | Path, config: Config, ora
     """Per-frame work while ``go`` (a multiprocessing Event) is unset, then :func:`run_survey`.
 
     Returns the :class:`~mission.pipeline.SurveyResult`; ``report["live"]`` says what the live
-    part did (``frames``, ``pairs``, ``busy_s``, ``behind`` at the end of capture, ``error``).
+    part did (``frames``, ``pairs``, ``busy_s``, ``behind`` at the end of capture, ``capture_cpu_s``
+    this process's CPU seconds until then, ``error``).
     """
     from mission.pipeline import run_survey
 
@@ -134,6 +135,7 @@ def live_survey(bundle_dir: str | Path, out_dir: str | Path, config: Config, ora
             status["error"] = f"{type(exc).__name__}: {exc}"
             status["mode"] = "batch after live failure"
             go.wait()
+    status["capture_cpu_s"] = round(time.process_time(), 2)  # this process's CPU until the capture ended
     return run_survey(bundle_dir, out_dir, config, oracle=oracle, progress=progress,  # type: ignore[arg-type]
                       live=status, **survey_kwargs)
 

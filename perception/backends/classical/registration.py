@@ -10,6 +10,7 @@ enough parallax.  Bundle adjustment runs after geometric growth steps and at the
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -166,6 +167,7 @@ def run_ba(state: SfMState, tr: Tracks, params: RegistrationParams, gauge: int, 
     cslot[cams] = np.arange(len(cams))
     rvec = np.array([cv2.Rodrigues(state.R[c])[0].ravel() for c in cams])
     fixed = cams == gauge
+    c0 = time.process_time()
     res = bundle_adjust(rvec, state.t[cams].copy(), state.points[tid_all].copy(), cslot[tr.image[obs]],
                         pslot[tr.track[obs]], tr.xy[obs], state.Kf, fixed,
                         refine_focal=params.refine_focal and final, max_nfev=params.ba_max_nfev)
@@ -175,6 +177,9 @@ def run_ba(state: SfMState, tr: Tracks, params: RegistrationParams, gauge: int, 
     state.points[tid_all] = res.points
     state.focal_factor *= res.focal_factor
     state.ba_rms_px = res.rms_px
+    log.debug("BA%s: %d cameras, %d points, %d observations, %d evaluations, RMS %.2f px, %.2f s CPU",
+              " (final)" if final else "", len(cams), len(tid_all), len(obs), res.n_eval, res.rms_px,
+              time.process_time() - c0)
     # Drop tracks whose observations no longer fit, then retriangulate everything else.
     state.point_ok[:] = False
     triangulate(state, tr, params, only_new=False)
