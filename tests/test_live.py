@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import signal
 import time
@@ -75,6 +76,15 @@ def _write_bundle(root: Path, scene) -> Path:
     return root
 
 
+async def _until(condition, timeout_s: float) -> None:
+    """Poll ``condition`` every 0.1 s until it holds or ``timeout_s`` passes (the assertions then say)."""
+    t_end = time.monotonic() + timeout_s
+    for _ in range(int(timeout_s * 10) + 1):
+        if condition() or time.monotonic() > t_end:
+            return
+        await asyncio.sleep(0.1)
+
+
 async def test_killed_live_worker_falls_back_to_batch_with_the_same_result(scene, tmp_path):
     bundle = _write_bundle(tmp_path / "survey", scene)
     cfg = Config(reconstruction=CFG)
@@ -83,12 +93,10 @@ async def test_killed_live_worker_falls_back_to_batch_with_the_same_result(scene
     kwargs = {"stop_after": "reconstruct"}
     live = await Worker(live_survey, (bundle, out, cfg), kwargs, gated=True).start()
     try:
-        t0 = time.monotonic()  # let it cache a frame or more, then kill it mid-capture
-        while not any((out / CACHE_DIRNAME).glob("*/features/*.npz")) and time.monotonic() - t0 < 120:
-            await asyncio.sleep(0.1)
+        # let it cache a frame or more, then kill it mid-capture
+        await _until(lambda: any((out / CACHE_DIRNAME).glob("*/features/*.npz")), 120.0)
         os.kill(live.pid, signal.SIGKILL)
-        while live.alive:
-            await asyncio.sleep(0.05)
+        await _until(lambda: not live.alive, 10.0)
         result, report = await collect(live, run_survey, (bundle, out, cfg), kwargs)
     finally:
         await live.close()
@@ -107,12 +115,23 @@ async def test_live_worker_released_after_capture_reports_its_work(scene, tmp_pa
     cfg = Config(reconstruction=CFG)
     out = tmp_path / "out"
     live = await Worker(live_survey, (bundle, out, cfg), {"stop_after": "reconstruct"}, gated=True).start()
-    t0 = time.monotonic()
-    while len(list((out / CACHE_DIRNAME).glob("*/features/*.npz"))) < 8 and time.monotonic() - t0 < 180:
-        await asyncio.sleep(0.2)
+    await _until(lambda: len(list((out / CACHE_DIRNAME).glob("*/features/*.npz"))) == 8, 180.0)
     result, report = await collect(live, run_survey, (bundle, out, cfg), {"stop_after": "reconstruct"})
     assert report["mode"] == "live" and report["frames"] == 8 and report["behind"] == 0
     before, after = result.report["cache"]["before"], result.report["cache"]["after"]
     # 8 frames <= all_pairs_up_to: the batch run matches all 28 pairs, the live worker had the 22 of gaps 1-4
     assert before == {"features": 8, "pairs": 22} and after == {"features": 8, "pairs": 28}
     assert result.report["reconstruction"]["registered_frames"] == 8
+
+
+def test_latency_goes_into_the_summary_and_report(tmp_path):
+    from mission.daemon import SurveyDaemon
+
+    (tmp_path / "report.json").write_text('{"selected_zone": 1}')
+    summary: dict = {}
+    SurveyDaemon._record_latency(summary, tmp_path, last_frame_t=100.0, plan_ready=107.5, uploaded=108.25)
+    expected = {"last_frame_to_verified_upload_s": 8.25, "last_frame_to_plan_s": 7.5, "upload_s": 0.75}
+    assert summary["latency"] == expected
+    assert json.loads((tmp_path / "report.json").read_text()) == {"selected_zone": 1, "latency": expected}
+    SurveyDaemon._record_latency(summary := {}, tmp_path, None, 1.0, 2.0)  # nothing kept: nothing to record
+    assert summary == {}
