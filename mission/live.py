@@ -47,6 +47,7 @@ class _Watcher:
 
     def new_records(self) -> list[Any]:
         from perception.bundle import read_camera, read_frames_csv
+        from perception.errors import InputError
 
         csv = self.root / "frames.csv"
         try:
@@ -56,7 +57,11 @@ class _Watcher:
         if mtime == self._mtime:
             return []
         self._mtime = mtime
-        rows = read_frames_csv(csv)
+        try:
+            rows = read_frames_csv(csv)
+        except InputError as exc:  # not a listing yet (or a bad one: the batch run reports it)
+            log.debug("frames.csv not readable yet: %s", exc)
+            return []
         if self.camera is None:
             self.camera = read_camera(self.root / "camera.json")
         new, self.listed = rows[self.listed:], len(rows)
