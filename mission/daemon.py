@@ -273,6 +273,7 @@ class SurveyDaemon:
         self._reject_final: tuple[tuple[int, int], Callable[[], None]] | None = None
         self._mission_current: tuple[int, int] | None = None  # the autopilot's MISSION_CURRENT (seq, total)
         self.refused: dict[str, int] = {}  # reason -> commands refused for it
+        self._standby: Worker | None = None  # the next survey's live worker, warming up
         self._commands = link.subscribe({"COMMAND_LONG"}, self._addressed, maxsize=64)
         self.require_signing = self.cfg.signing_key_file is not None
         if self.require_signing:
@@ -459,12 +460,16 @@ class SurveyDaemon:
             async with asyncio.TaskGroup() as tg:
                 self._tg = tg
                 tg.create_task(self._command_loop(), name="daemon-commands")
+                tg.create_task(self._refill_standby(), name="daemon-live-standby")
                 if self.interrupted:
                     tg.create_task(self._report_interrupted(), name="daemon-report-interrupted")
                 for fe in self.front_ends:
                     tg.create_task(fe(self), name=f"front-end {getattr(fe, '__name__', fe)}")
         finally:
             self._tg = None
+            if self._standby is not None:
+                await self._standby.close()
+                self._standby = None
             self._commands.close()
             remove()
             remove_events()
@@ -652,20 +657,46 @@ class SurveyDaemon:
 
     # ------------------------------------------------------------------ the survey
 
-    async def _start_live(self, bundle_dir: Path, out_dir: Path) -> Worker | None:
-        """The live worker (:mod:`mission.live`), started with the capture; None when disabled or it
-        cannot start (processing then runs as a batch after the capture)."""
-        if not self.cfg.live_processing or self.pipeline is not default_pipeline:
-            return None
-        from mission.live import live_survey
+    @property
+    def _live_enabled(self) -> bool:
+        return self.cfg.live_processing and self.pipeline is default_pipeline
 
-        worker = Worker(live_survey, (bundle_dir, out_dir, self.config), {"oracle": self.oracle}, gated=True)
+    async def _refill_standby(self) -> None:
+        """Start the next survey's live worker now (:func:`mission.live.live_standby`: it imports
+        OpenCV, torch and CasADi while nothing is being captured)."""
+        if not self._live_enabled:
+            return
+        if self._standby is not None:
+            if self._standby.alive:
+                return
+            dead, self._standby = self._standby, None
+            await dead.close()
+        from mission.live import live_standby
+
+        worker = Worker(live_standby, (), {}, gated=True, jobs=True)
         try:
-            return await worker.start()
+            await worker.start()
         except OSError as exc:  # no process could be spawned: the batch worker will say so too
             log.warning("live worker did not start (%s): processing after the capture", exc)
             await worker.close()
+            return
+        if self._standby is not None:  # another refill got there first
+            await worker.close()
+        else:
+            self._standby = worker
+
+    async def _start_live(self, bundle_dir: Path, out_dir: Path) -> Worker | None:
+        """The standby worker, given this survey; None when live processing is off or no worker
+        could be started (processing then runs as a batch after the capture)."""
+        if not self._live_enabled:
             return None
+        if self._standby is not None and not self._standby.alive:
+            log.warning("standby live worker exited with code %s; starting another", self._standby.exitcode)
+        await self._refill_standby()  # a no-op while the standby is alive
+        worker, self._standby = self._standby, None
+        if worker is not None:
+            worker.send((bundle_dir, out_dir, self.config, self.oracle, {}))
+        return worker
 
     async def _process(self, live: Worker | None, bundle_dir: Path, out_dir: Path,
                        on_progress: Callable[[str, float], None], summary: dict[str, Any]) -> Any:
@@ -777,6 +808,8 @@ class SurveyDaemon:
         finally:
             if live is not None:
                 await live.close()
+            if self._tg is not None and self._live_enabled:
+                self._tg.create_task(self._refill_standby(), name="daemon-live-standby")
         plan_ready = time.monotonic()
         self.last_result = result
         summary["stopped_after"] = result.stopped_after

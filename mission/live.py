@@ -26,7 +26,7 @@ from typing import Any
 
 from perception.config import Config
 
-__all__ = ["live_survey", "collect", "CACHE_DIRNAME", "LIVE_BACKENDS"]
+__all__ = ["live_survey", "live_standby", "collect", "CACHE_DIRNAME", "LIVE_BACKENDS"]
 
 log = logging.getLogger("dropzone.live")
 
@@ -76,9 +76,26 @@ class _Watcher:
 
 
 def _warm_imports() -> None:
-    """Import what the batch stages need while the vehicle is still flying (torch alone takes seconds)."""
+    """Import what the stages need before they run (torch alone takes seconds)."""
+    import mission.pipeline  # noqa: F401
+    import perception.backends.classical.live  # noqa: F401
     import perception.segmentation.classical  # noqa: F401
     import planner.landing  # noqa: F401
+
+
+def live_standby(progress: Callable[[str, float], None] | None = None, go: Any = None, jobs: Any = None,
+                 poll_s: float = 0.05) -> Any:
+    """A worker started ahead of a survey: imports what the pipeline needs, then waits for its job
+    ``(bundle_dir, out_dir, config, oracle, survey_kwargs)`` on ``jobs`` and runs :func:`live_survey`.
+
+    So the capture's seconds go to frames, not to starting Python and importing OpenCV, torch and
+    CasADi (several seconds of CPU; the whole of a 12 s capture on a loaded machine).
+    """
+    if jobs is None:
+        raise ValueError("live_standby needs the jobs queue")  # a programming error
+    _warm_imports()
+    bundle_dir, out_dir, config, oracle, survey_kwargs = jobs.get()
+    return live_survey(bundle_dir, out_dir, config, oracle, progress=progress, go=go, poll_s=poll_s, **survey_kwargs)
 
 
 def _watch(bundle_dir: Path, out_dir: Path, config: Config, go: Any, status: dict[str, Any], poll_s: float) -> None:

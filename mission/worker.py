@@ -85,19 +85,24 @@ class Worker:
     """One spawned process running ``fn(*args, progress=..., **kwargs)``.
 
     With ``gated`` the function also gets ``go=`` (a multiprocessing Event) that :meth:`release`
-    sets: the daemon starts the worker with the capture (it does per-frame work until then, see
-    :mod:`mission.live`) and releases it when the capture has ended.  Stage budgets count from
+    sets, with ``jobs`` a ``jobs=`` queue that :meth:`send` feeds: the daemon starts a standby
+    worker ahead of a survey (it imports what the pipeline needs), sends it the survey when the
+    capture starts (it does per-frame work until released, see :mod:`mission.live`) and releases
+    it when the capture has ended.  Stage budgets count from
     :meth:`result` on, so the capture's length never counts against one.
     """
 
     def __init__(self, fn: Callable[..., Any], args: tuple = (), kwargs: dict | None = None, *,
-                 gated: bool = False) -> None:
+                 gated: bool = False, jobs: bool = False) -> None:
         self._ctx = mp.get_context("spawn")
         self._q = self._ctx.Queue()
         kw = dict(kwargs or {})
         self._go = self._ctx.Event() if gated else None
         if self._go is not None:
             kw["go"] = self._go
+        self._jobs = self._ctx.Queue() if jobs else None
+        if self._jobs is not None:
+            kw["jobs"] = self._jobs
         self._proc = self._ctx.Process(target=_entry, args=(self._q, fn, args, kw, os.getpid()),
                                        name="dropzone-worker", daemon=True)
 
@@ -116,6 +121,12 @@ class Worker:
     @property
     def pid(self) -> int | None:
         return self._proc.pid
+
+    def send(self, job: Any) -> None:
+        """Hand a started ``jobs`` worker its job (``jobs.get()`` in the function returns it)."""
+        if self._jobs is None:
+            raise ValueError("this worker takes no jobs")  # a programming error
+        self._jobs.put(job)
 
     def release(self) -> None:
         """Set the ``go`` event of a gated worker (a no-op otherwise)."""
@@ -172,6 +183,8 @@ class Worker:
             if proc.is_alive():
                 proc.kill()
         self._q.close()
+        if self._jobs is not None:
+            self._jobs.close()
 
 
 async def run_in_worker(

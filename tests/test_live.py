@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mission.live import CACHE_DIRNAME, collect, live_survey
+from mission.live import CACHE_DIRNAME, collect, live_standby, live_survey
 from mission.pipeline import run_survey
 from mission.worker import Worker
 from perception.backends.classical.backend import ClassicalParams, frame_features, open_cache, reconstruct_classical
@@ -110,11 +110,12 @@ async def test_killed_live_worker_falls_back_to_batch_with_the_same_result(scene
         np.testing.assert_array_equal(T_ref, T_out)
 
 
-async def test_live_worker_released_after_capture_reports_its_work(scene, tmp_path):
+async def test_standby_worker_given_a_survey_then_released_reports_its_work(scene, tmp_path):
     bundle = _write_bundle(tmp_path / "survey", scene)
     cfg = Config(reconstruction=CFG)
     out = tmp_path / "out"
-    live = await Worker(live_survey, (bundle, out, cfg), {"stop_after": "reconstruct"}, gated=True).start()
+    live = await Worker(live_standby, (), {}, gated=True, jobs=True).start()  # as the daemon keeps one ready
+    live.send((bundle, out, cfg, None, {"stop_after": "reconstruct"}))
     await _until(lambda: len(list((out / CACHE_DIRNAME).glob("*/features/*.npz"))) == 8, 180.0)
     result, report = await collect(live, run_survey, (bundle, out, cfg), {"stop_after": "reconstruct"})
     assert report["mode"] == "live" and report["frames"] == 8 and report["behind"] == 0
