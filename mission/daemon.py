@@ -89,6 +89,9 @@ CANCEL_PARAM_REJECT = 1.0
 #: Odometry older than this (s) is not "the vehicle's current state" for a re-decision.
 MAX_ODOMETRY_AGE_S = 2.0
 
+#: At most one standby live worker is started per this many seconds (s).
+STANDBY_MIN_INTERVAL_S = 10.0
+
 #: Pipeline stages that belong to PLANNING (the rest are PROCESSING).
 PLANNING_STAGES = ("zones", "ugv", "trajectory", "plan", "mission")
 
@@ -274,6 +277,8 @@ class SurveyDaemon:
         self._mission_current: tuple[int, int] | None = None  # the autopilot's MISSION_CURRENT (seq, total)
         self.refused: dict[str, int] = {}  # reason -> commands refused for it
         self._standby: Worker | None = None  # the next survey's live worker, warming up
+        self._standby_started = -math.inf
+        self._standby_lock = asyncio.Lock()
         self._commands = link.subscribe({"COMMAND_LONG"}, self._addressed, maxsize=64)
         self.require_signing = self.cfg.signing_key_file is not None
         if self.require_signing:
@@ -460,7 +465,7 @@ class SurveyDaemon:
             async with asyncio.TaskGroup() as tg:
                 self._tg = tg
                 tg.create_task(self._command_loop(), name="daemon-commands")
-                tg.create_task(self._refill_standby(), name="daemon-live-standby")
+                self._start_refill()
                 if self.interrupted:
                     tg.create_task(self._report_interrupted(), name="daemon-report-interrupted")
                 for fe in self.front_ends:
@@ -663,27 +668,40 @@ class SurveyDaemon:
 
     async def _refill_standby(self) -> None:
         """Start the next survey's live worker now (:func:`mission.live.live_standby`: it imports
-        OpenCV, torch and CasADi while nothing is being captured)."""
+        OpenCV, torch and CasADi while nothing is being captured).  A survey starting meanwhile
+        waits for this start (the lock) instead of going without."""
         if not self._live_enabled:
             return
-        if self._standby is not None:
-            if self._standby.alive:
-                return
-            dead, self._standby = self._standby, None
-            await dead.close()
-        from mission.live import live_standby
+        async with self._standby_lock:
+            if self._standby is not None:
+                if self._standby.alive:
+                    return
+                dead, self._standby = self._standby, None
+                await dead.close()
+            now = time.monotonic()
+            if now - self._standby_started < STANDBY_MIN_INTERVAL_S:
+                return  # surveys failing in a row (no camera) must not spawn a process each
+            self._standby_started = now
+            from mission.live import live_standby
 
-        worker = Worker(live_standby, (), {}, gated=True, jobs=True)
-        try:
-            await worker.start()
-        except OSError as exc:  # no process could be spawned: the batch worker will say so too
-            log.warning("live worker did not start (%s): processing after the capture", exc)
-            await worker.close()
-            return
-        if self._standby is not None:  # another refill got there first
-            await worker.close()
-        else:
+            worker = Worker(live_standby, (), {}, gated=True, jobs=True)
+            try:
+                await worker.start()
+            except OSError as exc:  # no process could be spawned: the batch worker will say so too
+                log.warning("live worker did not start (%s): processing after the capture", exc)
+                await worker.close()
+                return
             self._standby = worker
+
+    def _start_refill(self) -> None:
+        """:meth:`_refill_standby` as a task of the daemon's TaskGroup (none while it shuts down)."""
+        if self._tg is None or not self._live_enabled:
+            return
+        coro = self._refill_standby()
+        try:
+            self._tg.create_task(coro, name="daemon-live-standby")
+        except RuntimeError:  # the TaskGroup is shutting down
+            coro.close()
 
     async def _start_live(self, bundle_dir: Path, out_dir: Path) -> Worker | None:
         """The standby worker, given this survey; None when live processing is off or no worker
@@ -808,8 +826,7 @@ class SurveyDaemon:
         finally:
             if live is not None:
                 await live.close()
-            if self._tg is not None and self._live_enabled:
-                self._tg.create_task(self._refill_standby(), name="daemon-live-standby")
+            self._start_refill()
         plan_ready = time.monotonic()
         self.last_result = result
         summary["stopped_after"] = result.stopped_after
