@@ -6,8 +6,9 @@ watches the bundle being written (``frames.csv`` lists a frame only once its ima
 odometry covering it are on disk, see :class:`mission.capture.SurveyRecorder`) and hands each new
 frame to :class:`perception.backends.classical.live.LiveMatcher`, which stores features and
 verified pairs in ``OUT/cache/`` — the cache :func:`mission.pipeline.run_survey` reads.  Then it
-runs :func:`~mission.pipeline.run_survey` itself, in the same warm process (modules imported
-during the capture).  ``dropzone survey`` runs the same ``run_survey`` with an empty cache: the
+runs :func:`~mission.pipeline.run_survey` itself, in the same warm process: the daemon starts it
+ahead of the survey as :func:`live_standby`, which imports OpenCV, torch and CasADi and then waits
+for its survey.  ``dropzone survey`` runs the same ``run_survey`` with an empty cache: the
 result is the same, only later.
 
 The live part can only save time, never change a result: it reads committed frames, writes
