@@ -66,7 +66,8 @@ class OpeningParams:
     ring_m: tuple[float, float] = (0.75, 4.0)
     ground_radius_m: float = 10.0
     min_rise_m: float = 0.25
-    min_enclosure: float = 0.7
+    #: 0.6: a culvert mouth in an embankment has open ground on its downhill side (62 % measured)
+    min_enclosure: float = 0.6
     #: a candidate only the frames found (no classifier support) must be a shaft: enclosed all round
     min_enclosure_views: float = 0.85
     min_recess_views_m: float = 0.5
@@ -268,8 +269,10 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
             verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                        f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
         elif c.centre is not None and (enclosure < p.min_enclosure_views or recess < p.min_recess_views_m):
-            verdict = (f"seen only by the frames, and no shaft: enclosure {enclosure:.0%} < "
-                       f"{p.min_enclosure_views:.0%} or recess {recess:.2f} m < {p.min_recess_views_m:.2f} m")
+            short = [f"enclosure {enclosure:.0%} < {p.min_enclosure_views:.0%}"] if enclosure < p.min_enclosure_views \
+                else []
+            short += [f"recess {recess:.2f} m < {p.min_recess_views_m:.2f} m"] if recess < p.min_recess_views_m else []
+            verdict = f"seen only by the frames, and no shaft: {', '.join(short)}"
     if views and verdict is None:
         dark, seen, image = _vote(views, c, rep, p)
     else:  # rejected on geometry: the frames are not asked; their blobs are reported
