@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from perception.cloud import unproject_depth
 from perception.errors import InputError
 from perception.types import Frame, Reconstruction
 
@@ -97,11 +98,12 @@ def views_from(recon: Reconstruction, frames: Sequence[Frame], params: ViewParam
         ok = (depth > 0) & (conf >= p.min_conf) & np.isfinite(depth)
         if ok.sum() < 16:
             continue
-        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         d = np.where(ok, depth, np.nan).astype(np.float64)
-        cam = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], axis=-1)
         T = recon.T_wc[k].astype(np.float64)
-        xyz = (cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+        pts, flat = unproject_depth(d, K, T)
+        xyz = np.full((h * w, 3), np.nan, np.float32)
+        xyz[flat] = pts
+        xyz = xyz.reshape(h, w, 3)
         gsd = float(np.nanmedian(d) / K[0, 0])
         lum = image.astype(np.float32).mean(axis=2) / 255.0
         bg = cv2.GaussianBlur(lum, (0, 0), max(1.0, p.background_m / gsd))
