@@ -75,18 +75,21 @@ class _Run:
         log.info("%s ...", name)
         self.current = name
         self.progress(name, 0.0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
             self.timings[name] = round(time.perf_counter() - t0, 4)
             self.report["timings_s"] = dict(self.timings)
+            # CPU seconds of every thread of this process: steadier than wall time on a shared machine
+            self.report.setdefault("cpu_s", {})[name] = round(time.process_time() - c0, 3)
             # the process's peak so far (Linux: KiB), so a stage that grows memory shows where
             self.report.setdefault("peak_rss_mb", {})[name] = round(
                 resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         self.stopped = name
         self.progress(name, 1.0)
-        log.info("%s done in %.2f s (peak RSS %.0f MB)", name, self.timings[name], self.report["peak_rss_mb"][name])
+        log.info("%s done in %.2f s (%.1f s CPU, peak RSS %.0f MB)", name, self.timings[name],
+                 self.report["cpu_s"][name], self.report["peak_rss_mb"][name])
 
 
 # ---------------------------------------------------------------- stages
@@ -189,7 +192,10 @@ def _segment(run: _Run, recon: Reconstruction) -> SemanticCloud:
     lifted = lift_segmentation(recon, seg, cfg.voxel_m, min_conf=cfg.min_depth_conf)
     run.report["segmentation"] = {"backend": seg.backend, "keyframes": len(seg.keyframes), "frames": len(seg),
                                   "instances": seg.n_instances, "map_size": list(seg.instance_maps.shape[1:]),
-                                  "voxel_m": lifted.voxel_m}
+                                  "voxel_m": lifted.voxel_m, "voxel_z_m": lifted.voxel_z_m}
+    if lifted.voxel_m > run.config.traversability.d_res:
+        log.warning("the survey needs more voxels than the budget: %.2f m voxels leave some %.2f m map cells unknown",
+                    lifted.voxel_m, run.config.traversability.d_res)
     return lifted.cloud
 
 

@@ -202,3 +202,20 @@ def test_voxel_accumulator_merging_in_batches_changes_nothing(monkeypatch):
     np.testing.assert_allclose(a.xyz, b.xyz)
     np.testing.assert_array_equal(a.instance_id, b.instance_id)
     np.testing.assert_allclose(a.class_prob, b.class_prob, atol=1e-6)
+
+
+def test_voxel_budget_coarsens_height_before_ground() -> None:
+    # two layers 0.3 m apart over a 20 x 20 grid of 0.25 m cells: 800 voxels of 0.25 m, budget 500.
+    # Merging the layers (0.5 m high voxels) fits; growing the ground edge would leave map cells empty.
+    from perception.segmentation.lifting import _VoxelAccumulator
+
+    g = (np.arange(20) + 0.5) * 0.25
+    x, y = np.meshgrid(g, g)
+    xyz = np.concatenate([np.column_stack([x.ravel(), y.ravel(), np.full(400, z)]) for z in (0.05, 0.35)])
+    prob = np.tile(np.eye(N_CLASSES)[3], (800, 1))
+    acc = _VoxelAccumulator(0.25, max_voxels=500)
+    acc.add(xyz, np.ones(800), prob, np.zeros(800, np.int64))
+    cloud = acc.cloud()
+    assert (acc.voxel_m, acc.voxel_z_m) == (0.25, 0.5) and len(cloud) == 400
+    assert np.allclose(cloud.xyz[:, 2], 0.2)  # each voxel the mean of its two layers
+    assert len(np.unique(np.floor(cloud.xyz[:, :2] / 0.25), axis=0)) == 400  # every ground cell still held

@@ -52,12 +52,14 @@ def split_composite(cid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 @dataclass(frozen=True)
 class LiftedCloud:
     """The cloud and what went into it: ``frames_used`` (bundle indices), ``points_in`` before
-    voxels, ``voxel_m`` the voxel edge used (above the one asked for when the voxel budget bound)."""
+    voxels, ``voxel_m`` / ``voxel_z_m`` the ground / height voxel edges used (above the one asked
+    for when the voxel budget bound)."""
 
     cloud: SemanticCloud
     frames_used: np.ndarray
     points_in: int
     voxel_m: float
+    voxel_z_m: float
 
 
 #: Voxel indices are packed into one int64 key, 21 bits per axis (±2**20 voxels: ±105 km at 0.1 m).
@@ -106,16 +108,22 @@ class _VoxelAccumulator:
     Memory is bounded by design: at most ``max_voxels`` voxels (about 160 bytes each, plus one
     vote row per label seen there) plus :attr:`MERGE_EVERY_POINTS` raw points, about twice that
     while merging (some 500 MB by default).  A survey whose surface would need more voxels gets
-    coarser ones: the voxel edge doubles and the sums are re-binned (exact: they are additive),
-    so ``voxel_m`` may end above the size asked for.
+    coarser ones and the sums are re-binned (exact: they are additive).  The height edge doubles
+    first, up to :attr:`MAX_Z_TO_XY` times the ground edge, and only then the ground edge: a top-down
+    survey's surface is one or two voxels deep, and a ground edge above the map's cell leaves cells
+    unknown (a 75-photo survey at 54 m went from 32 % to full coverage).  So ``voxel_m`` (ground) and
+    ``voxel_z_m`` may end above the size asked for.
     """
 
     #: Raw points held before they are merged into the voxels: bounds memory while merging
     #: (one ``np.unique`` over everything so far) only every few frames, not after each one.
     MERGE_EVERY_POINTS = 400_000
+    #: The height edge grows up to this multiple of the ground edge before the ground edge grows.
+    MAX_Z_TO_XY = 4.0
 
     def __init__(self, voxel_m: float, max_voxels: int = 1_000_000) -> None:
-        self.voxel_m = voxel_m
+        self.voxel_m = voxel_m  # ground (x, y) edge
+        self.voxel_z_m = voxel_m
         self.max_voxels = max_voxels
         self.keys: np.ndarray = np.zeros(0, np.int64)  # packed voxel keys, sorted
         self.sums: np.ndarray = np.zeros((0, 3 + 1 + N_CLASSES + 1))  # xyz, conf, prob, count
@@ -137,14 +145,17 @@ class _VoxelAccumulator:
         rows = np.concatenate([r for _, r, _ in self._pending])
         label = np.concatenate([lab for _, _, lab in self._pending])
         self._pending, self._pending_points = [], 0
-        keys = _pack_voxels(np.floor(xyz / self.voxel_m).astype(np.int64))
+        edge = np.array([self.voxel_m, self.voxel_m, self.voxel_z_m])
+        keys = _pack_voxels(np.floor(xyz / edge).astype(np.int64))
         n_old = len(self.keys)
         new_votes = np.column_stack([n_old + np.arange(len(label)), label, np.ones(len(label), np.int64)])
         self.keys, self.sums, self.votes = _combine(np.concatenate([self.keys, keys]), self.sums, rows,
                                                     np.concatenate([self.votes, new_votes]))
         while len(self.keys) > self.max_voxels:
-            self.voxel_m *= 2.0
-            coarse = _pack_voxels(np.floor_divide(_unpack_voxels(self.keys), 2))
+            factor = np.array([1, 1, 2]) if self.voxel_z_m < self.MAX_Z_TO_XY * self.voxel_m else np.array([2, 2, 1])
+            self.voxel_m *= float(factor[0])
+            self.voxel_z_m *= float(factor[2])
+            coarse = _pack_voxels(np.floor_divide(_unpack_voxels(self.keys), factor))
             self.keys, self.sums, self.votes = _combine(coarse, self.sums[:0], self.sums, self.votes)
 
     def cloud(self) -> SemanticCloud:
@@ -223,4 +234,4 @@ def lift_segmentation(
     if not used:
         raise InputError("lift_segmentation: no registered, segmented frame has valid depth")
     cloud = acc.cloud()
-    return LiftedCloud(cloud, np.asarray(used), points, acc.voxel_m)
+    return LiftedCloud(cloud, np.asarray(used), points, acc.voxel_m, acc.voxel_z_m)
