@@ -31,6 +31,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+#: The bounds the figures are compared with: a real survey in 3 minutes and 2 GB (issue 20).
+BOUND_S, BOUND_MB = 180.0, 2048.0
 
 
 def _survey(bundle: Path, out: Path, label: str, target: tuple[float, float, float] | None = None) -> dict:
@@ -47,10 +49,15 @@ def _survey(bundle: Path, out: Path, label: str, target: tuple[float, float, flo
     wall, cpu = time.monotonic() - t0, time.process_time() - c0
     report = json.loads((out / "report.json").read_text())
     rss, cpu_s = report.get("peak_rss_mb", {}), report.get("cpu_s", {})
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n== {label}: {outcome}")
-    print(f"   total {wall:.1f} s wall, {cpu:.1f} s CPU (this process); peak RSS "
-          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB; report.html "
+    print(f"   total {wall:.1f} s wall (issue 20's bound {BOUND_S:.0f} s), {cpu:.1f} s CPU (this process); "
+          f"peak RSS {peak_mb:.0f} MB (bound {BOUND_MB:.0f} MB); report.html "
           f"{'written' if (out / 'report.html').exists() else 'MISSING'}")
+    maps = out / "maps.npz"
+    if maps.exists():
+        with np.load(maps) as m:
+            print(f"   map {m['known'].shape[1]}x{m['known'].shape[0]} cells, {100 * m['known'].mean():.0f} % known")
     for stage, sec in report.get("timings_s", {}).items():
         print(f"   {stage:<15} {sec:7.2f} s wall {cpu_s.get(stage, float('nan')):7.2f} s CPU   "
               f"peak RSS so far {rss.get(stage, float('nan')):6.0f} MB")
