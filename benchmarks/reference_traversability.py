@@ -129,7 +129,9 @@ def reference_layers(
                 + cfg.w_r * _ramp_down(rough[i, j], cfg.sigma_soft_m, cfg.sigma_hard_m)
                 + cfg.w_c * _ramp_up(clearance[i, j], cfg.d_hard_m, cfg.d_soft_m)
             )
-            t_geo[i, j] = 0.5 * (1.0 + score) if certified[i, j] else 0.0  # the geometric veto
+            share = min(1.0, pconf[i, j] / cfg.min_geo_conf) if cfg.min_geo_conf > 0 else 1.0
+            # the geometric veto: what geometry does not certify stays below 0.5, ranked by S
+            t_geo[i, j] = 0.5 * (1.0 + score) if certified[i, j] else cfg.uncertified_max * score * share
             t_sem[i, j] = tau[int(cls[i, j])]
             T[i, j] = t_geo[i, j] * t_sem[i, j] ** (1.0 - cfg.alpha) * pconf[i, j]
     return {

@@ -37,6 +37,8 @@ from perception.errors import DropzoneError
 from perception.groundtruth import read_scene, scene_entrance_xyz
 
 REPO = Path(__file__).resolve().parents[1]
+TRAV_KEYS = ("trav_geo_auc", "trav_fusion_auc", "trav_geo_macc", "trav_fusion_macc", "trav_fusion_mse",
+             "trav_coverage")
 
 
 def write_survey_bundle(spec: BundleSpec, bank: TextureBank, out: Path, frames: int, overlap: float) -> None:
@@ -73,7 +75,7 @@ def one(bundle: Path, out: Path, given_target: bool) -> dict:
     outcome = "refused" if refused or safe is None else ("safe" if safe else "UNSAFE")
     return {"scene": bundle.name, "outcome": outcome, "zone_safe": safe, "zone_reachable": m.get("zone_reachable"),
             "entrance_error_m": m.get("entrance_error_m"), "miou": m.get("miou"), "wall_s": round(wall, 1),
-            "refused": refused}
+            "refused": refused, **{k: m.get(k) for k in TRAV_KEYS}}
 
 
 def main() -> None:

@@ -133,6 +133,9 @@ class TraversabilityConfig(_Section):
     max_bump_m: Pos = Field(
         0.08, description="wheel-scale roughness: largest |h - 3x3 mean| geometry certifies (m)")
     min_geo_conf: Unit = Field(0.5, description="depth confidence below which geometry certifies nothing")
+    uncertified_max: Annotated[float, Field(ge=0, lt=0.5)] = Field(
+        0.25, description="ceiling of the ranking score T_geo of a known cell geometry does not certify "
+                          "(this × S × depth-confidence share; 0: the hard 0); below zones.ugv_min_T")
     w_s: Unit = Field(0.4, description="weight of T_slope in T_geo")
     w_r: Unit = Field(0.3, description="weight of T_rough in T_geo")
     w_c: Unit = Field(0.3, description="weight of T_clear in T_geo")
@@ -262,6 +265,16 @@ class Config(_Section):
     zones: ZoneConfig = Field(default_factory=ZoneConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     mission: MissionConfig = Field(default_factory=MissionConfig)
+
+    @model_validator(mode="after")
+    def _uncertified_impassable(self) -> Config:
+        # Uncertified cells get a ranking score up to uncertified_max (so do their fused T): below
+        # ugv_min_T the UGV planner still treats them as impassable, as it did when they were 0.
+        if self.traversability.uncertified_max >= self.zones.ugv_min_T:
+            raise ValueError(f"traversability.uncertified_max ({self.traversability.uncertified_max}) must be "
+                             f"below zones.ugv_min_T ({self.zones.ugv_min_T}): the UGV must never drive on a "
+                             "cell geometry did not certify")
+        return self
 
     def dump(self) -> dict:
         """JSON/YAML-ready dict of the effective configuration."""

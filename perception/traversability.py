@@ -16,7 +16,8 @@ Geometric veto and fusion (issue 18).  Geometry's verdict is a certification
 (:func:`geometry_certified`: confident depth, slope below ``certify_slope_deg``, wheel-scale
 bumps below ``max_bump_m``, no height step, and ``d_hard_m`` of clearance from height steps);
 the paper's weighted score ``S = w_s T_slope + w_r T_rough + w_c T_clear`` only ranks certified
-cells: ``T_geo = (1 + S) / 2`` where certified, 0 elsewhere, so geometry
+cells: ``T_geo = (1 + S) / 2`` where certified, at most ``uncertified_max`` (< 0.5) elsewhere
+(:func:`geometric_score`: a ranking score for the metrics, never a verdict), so geometry
 alone calls a cell traversable (T > 0.5) exactly when it certifies it and S > 0.  The paper's S
 alone is no veto (a cell whose roughness score is 0 still reaches 0.7), and its k' roughness is
 none either: its 2 m window's height std also counts slope and the foot of a neighbouring wall
@@ -55,6 +56,7 @@ __all__ = [
     "bump_m",
     "geometry_certified",
     "geometry_verdict",
+    "geometric_score",
     "occupied_cells",
     "clearance_m",
     "ramp_down",
@@ -258,6 +260,26 @@ def tau_lookup(cfg: TraversabilityConfig) -> np.ndarray:
     return lut
 
 
+def geometric_score(S: np.ndarray, certified: np.ndarray, known: np.ndarray, depth_conf: np.ndarray,
+                    cfg: TraversabilityConfig) -> np.ndarray:
+    """T_geo (rows, cols): ``(1 + S) / 2`` in (0.5, 1] on certified cells (the veto: only they pass
+    0.5), ``uncertified_max · S · min(1, depth_conf / min_geo_conf)`` in [0, uncertified_max] on the
+    other known cells, 0 on unknown ones.
+
+    The second branch ranks what geometry rejects (a 16 deg slope above a wall's foot, a grass cell
+    rejected for one noisy bump above a riprap cell): the paper's S is informative there too (held-out
+    photo-textured scenes, benchmarks/trav_decompose.py).  It is a ranking score, never a verdict:
+    it stays below 0.5 (:func:`geometry_verdict`, the zone veto) and, with the fused T it bounds,
+    below ``zones.ugv_min_T`` (Config checks it), so the UGV planner still treats such cells as impassable.
+    """
+    if cfg.min_geo_conf > 0:
+        share = np.clip(np.nan_to_num(depth_conf / cfg.min_geo_conf, nan=0.0), 0.0, 1.0)
+    else:
+        share = np.ones_like(depth_conf)
+    ranked = cfg.uncertified_max * np.clip(S, 0.0, 1.0) * share
+    return np.where(certified, 0.5 * (1.0 + S), np.where(known, ranked, 0.0))
+
+
 def fuse(T_geo: np.ndarray, T_sem: np.ndarray, conf: np.ndarray, known: np.ndarray, alpha: float) -> np.ndarray:
     """T = T_geo · T_sem^(1 − α) · p_conf on known cells, 0 elsewhere (module docstring).
 
@@ -302,7 +324,7 @@ def traversability_from_grid(grid: BevGrid, cfg: TraversabilityConfig | None = N
         + cfg.w_r * ramp_down(rough, cfg.sigma_soft_m, cfg.sigma_hard_m)
         + cfg.w_c * ramp_up(clear, cfg.d_hard_m, cfg.d_soft_m)
     )
-    t_geo = np.where(certified, 0.5 * (1.0 + t_geo), 0.0)  # the geometric veto; S ranks certified cells
+    t_geo = geometric_score(t_geo, certified, known, conf, cfg)
     t_sem = np.where(known, tau_lookup(cfg)[grid.class_id], 0.0)
     if sem_conf is not None:
         conf = conf * np.where(known, np.clip(sem_conf, 0.0, 1.0), 0.0)  # p_conf: depth x classifier

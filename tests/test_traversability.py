@@ -19,6 +19,7 @@ from perception.errors import InputError  # noqa: E402
 from perception.maps_io import MAP_LAYERS, load_maps_npz, save_maps_npz  # noqa: E402
 from perception.render_maps import UNKNOWN_RGB, render_layer, render_layer_png, render_traversability_pngs  # noqa: E402
 from perception.traversability import (  # noqa: E402
+    geometry_verdict,
     ramp_down,
     ramp_up,
     smallest_eigenvector_sym3,
@@ -154,7 +155,8 @@ def test_tilted_plane_gives_its_slope_everywhere(ax, ay):
     t_rough = float(ramp_down(m.roughness[6, 7], 0.03, 0.1))
     score = 0.4 * t_slope + 0.3 * t_rough + (0.0 if steep else 0.3)
     certified = expected <= 15.0  # certify_slope_deg
-    assert m.T_geo[6, 7] == pytest.approx(0.5 * (1.0 + score) if certified else 0.0)  # too steep: vetoed
+    # too steep: vetoed, S kept only as a ranking score below 0.5
+    assert m.T_geo[6, 7] == pytest.approx(0.5 * (1.0 + score) if certified else 0.25 * score)
 
 
 def test_plane_with_hole_ignores_empty_cells():
@@ -178,8 +180,10 @@ def test_collinear_neighbourhood_has_no_slope():
     xyz, cls = grid_points_at_centres(1, 8, lambda x, y: 0.1 * x)
     m = traversability_map((xyz, cls), cfg(), window=(0.0, 0.0, 1, 8))
     assert np.isnan(m.slope).all()
-    # no plane, so geometry certifies nothing: vetoed (T_slope = 0 alone would have left 0.3 + ...)
-    np.testing.assert_array_equal(m.T_geo, 0.0)
+    # no plane, so geometry certifies nothing: vetoed (T_slope = 0 alone would have left 0.3 + ...);
+    # the rest of S only ranks them, at uncertified_max x S
+    assert not geometry_verdict(m).any()
+    np.testing.assert_allclose(m.T_geo, 0.25 * (0.3 * ramp_down(m.roughness, 0.03, 0.1) + 0.3))
 
 
 def test_smallest_eigenvector_matches_lapack():
@@ -215,8 +219,9 @@ def test_step_gives_roughness_and_clearance():
     t_slope = ramp_down(m.slope[4], 10.0, 25.0)
     t_rough = ramp_down(m.roughness[4], 0.03, 0.10)
     certified = expected >= 0.5  # d_hard_m from the step's hazard columns
-    np.testing.assert_allclose(m.T_geo[4], np.where(certified, 0.5 * (1 + 0.4 * t_slope + 0.3 * t_rough + 0.3 * t_clear), 0))
-    assert m.T_geo[4, 9] == 0.0 and m.T_geo[4, 8] == 0.0 and m.T_geo[4, 0] > m.T_geo[4, 5] > 0.5
+    score = 0.4 * t_slope + 0.3 * t_rough + 0.3 * t_clear
+    np.testing.assert_allclose(m.T_geo[4], np.where(certified, 0.5 * (1 + score), 0.25 * score))
+    assert not geometry_verdict(m)[4, 8:12].any() and m.T_geo[4, 0] > m.T_geo[4, 5] > 0.5
 
 
 def test_small_step_is_no_hazard():
@@ -262,7 +267,8 @@ def test_single_cell_cloud():
     assert (m.x0, m.y0) == (1.0, 2.0)
     assert m.height[0, 0] == pytest.approx(6.0) and m.class_id[0, 0] == 2 and m.conf[0, 0] == pytest.approx(0.7)
     assert np.isnan(m.slope[0, 0]) and m.roughness[0, 0] == 0.0 and np.isinf(m.clearance[0, 0])
-    assert m.T_geo[0, 0] == 0.0 and m.T[0, 0] == 0.0  # no plane: geometry certifies nothing
+    assert not geometry_verdict(m)[0, 0]  # no plane: geometry certifies nothing; S = 0.3 + 0.3 ranks it
+    assert m.T_geo[0, 0] == pytest.approx(0.25 * 0.6) and m.T[0, 0] == pytest.approx(0.15 * np.sqrt(0.8) * 0.7)
 
 
 # --- fast == per-cell reference ---------------------------------------------------------------------
@@ -383,11 +389,9 @@ def test_riprap_labelled_grass_is_vetoed_and_no_zone_lands_on_it():
     m = traversability_from_grid(_grid(h, cls), c)
     assert (np.nanmax(m.slope[rip]) < 5.0) and (np.nanmax(np.abs(np.diff(h[:, 40:], axis=1))) <= c.step_m)
     assert (_paper_blend_T(m, c)[:, 42:] >= 0.6).all()  # the old fusion made the riprap a candidate
-    assert (m.T_geo[rip] == 0).all() and (m.T[rip] == 0).all()
+    assert not geometry_verdict(m)[rip].any() and (m.T[rip] < ZoneConfig().ugv_min_T).all()
     assert (m.T[:, :38] > 0.6).all()  # the paved side stays selectable
     target = np.array([10.5, 7.5, 0.0])  # on the riprap's edge: the nearest zones would be on it
-    from perception.config import ZoneConfig
-
     zc = ZoneConfig()
     cands = zone_candidates(m, target[:2], zc)
     assert len(cands) and (cands.x <= 40 * RES - zc.footprint_radius_m).all()
@@ -407,10 +411,10 @@ def test_lawn_to_pavement_step_and_low_confidence_are_vetoed():
     on_ramp = (x > 7.25) & (x < 8.25)
     assert np.nanmax(m.slope[:, on_ramp]) < c.s_hard_deg and np.nanmax(np.abs(np.diff(ramp))) < c.step_m
     assert (_paper_blend_T(m, c)[5:-5, on_ramp] >= 0.6).any()  # eq. 16 would have let it through
-    assert (m.T[:, on_ramp] == 0).all() and (m.T_geo[:, on_ramp] == 0).all()
+    assert not geometry_verdict(m)[:, on_ramp].any() and (m.T[:, on_ramp] < ZoneConfig().ugv_min_T).all()
     # low-confidence depth certifies nothing, whatever the class
     low = traversability_from_grid(_grid(np.zeros((20, 20)), np.ones((20, 20)), conf=0.3), c)
-    assert (low.T_geo == 0).all() and (low.T == 0).all()
+    assert not geometry_verdict(low).any() and (low.T < ZoneConfig().ugv_min_T).all()
 
 
 def test_semantics_never_lifts_T_above_geometry():
@@ -467,3 +471,37 @@ def test_classifier_confidence_flows_into_p_conf_and_blocks_uncertain_cells():
     assert (u.T[inner] < t_th).all()
     with pytest.raises(InputError, match="class_prob"):
         traversability_map(SemanticCloud(xyz, cls, ids, depth_conf, sure[:, :5]), c)
+
+
+def test_uncertified_cells_are_ranked_by_S_below_the_veto_and_stay_impassable():
+    """Paving, then sparse 0.15 m rocks, then a ±0.12 m checkerboard (no step > step_m anywhere):
+    geometry certifies neither rocks nor checkerboard, which keep S as a ranking score (the
+    smoother rock field above the checkerboard) below 0.5 and below ugv_min_T."""
+    from planner.reachability import blocked_cells
+    from planner.zones import zone_candidates
+
+    rows, cols = 40, 60
+    ii, jj = np.mgrid[0:rows, 0:cols]
+    h = np.zeros((rows, cols))
+    rock = (jj >= 30) & (jj < 45) & (ii % 3 == 0) & (jj % 3 == 0)
+    h[rock] = 0.15  # bump 0.13 > max_bump_m
+    h[:, 45:] = np.where((ii + jj)[:, 45:] % 2 == 0, 0.12, -0.12)  # bump 0.11, roughness 0.12
+    conf = np.where(jj < 15, 0.25, 1.0)  # half the depth confidence certification needs
+    c = cfg()
+    m = traversability_from_grid(_grid(h, np.ones((rows, cols)), conf), c)
+    verdict = geometry_verdict(m)
+    assert verdict[10:30, 18:26].all() and not verdict[rock].any() and not verdict[:, 46:].any()
+    assert not verdict[:, :15].any()
+    assert (m.T_geo[~verdict] <= c.uncertified_max).all() and (m.T_geo[rock] > 0).all()
+    assert m.T_geo[rock & (ii > 5) & (ii < 35)].min() > m.T_geo[5:35, 47:58].max()  # S orders the rejected
+    # low depth confidence scales the ranking score: half the certification level, half the score
+    flat = traversability_from_grid(_grid(np.zeros((rows, cols)), np.ones((rows, cols)), 1.0), c)
+    np.testing.assert_allclose(m.T_geo[20, 5], 0.5 * c.uncertified_max * (2 * flat.T_geo[20, 5] - 1))
+    zc = ZoneConfig()
+    assert c.uncertified_max < zc.ugv_min_T
+    assert blocked_cells(m, zc)[~verdict].all()  # the UGV never drives where geometry said no
+    cands = zone_candidates(m, np.array([9.0, 5.0]), zc)
+    assert len(cands) and verdict[cands.rows, cands.cols].all() and (cands.x < 30 * RES).all()
+    # uncertified_max = 0 is the hard veto of old
+    hard = traversability_from_grid(_grid(h, np.ones((rows, cols)), conf), cfg(uncertified_max=0.0))
+    assert (hard.T_geo[~verdict] == 0).all() and np.array_equal(geometry_verdict(hard), verdict)
