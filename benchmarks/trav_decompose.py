@@ -2,18 +2,20 @@
 
 For each survey output (``OUT`` beside its bundle, as :mod:`benchmarks.zones_heldout_eval` leaves
 them in ``--work``) the map is scored over the seen ground-truth cells (DESIGN.md "Outputs") and
-over the seen cells the map knows, then rebuilt from ``OUT/cloud.npz`` with the real classes, with
+over the seen cells the map knows (and as the hard veto of old, :func:`hard_veto`), then rebuilt from ``OUT/cloud.npz`` with the real classes, with
 each point relabelled by the true class of its cell (oracle semantics, real geometry), and from the
 true height grid with the real classes (oracle geometry).  The gap between the rows says which
 stage to fix.
 
     python benchmarks/trav_decompose.py --work /tmp/zones_heldout [--suffix found-out]
+    python benchmarks/trav_decompose.py --out OUT --bundle SURVEY   (one survey, e.g. brighton_beach)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +53,13 @@ def _scores(tmap: TraversabilityMap, truth: TerrainTruth, seen: np.ndarray) -> d
                               / max((~truth.traversable & seen).sum(), 1))}
 
 
+def hard_veto(tmap: TraversabilityMap) -> TraversabilityMap:
+    """The map as it was before uncertified cells kept a ranking score (``uncertified_max = 0``):
+    exact, since that score is the only thing the option changes."""
+    cert = tmap.known & (tmap.T_geo > 0.5)
+    return replace(tmap, T_geo=np.where(cert, tmap.T_geo, 0.0), T=np.where(cert, tmap.T, 0.0))
+
+
 def decompose(out: Path, bundle: Path, cfg: TraversabilityConfig) -> dict[str, object]:
     gt = bundle / "groundtruth"
     truth = read_terrain(gt / "terrain.npz")
@@ -60,6 +69,7 @@ def decompose(out: Path, bundle: Path, cfg: TraversabilityConfig) -> dict[str, o
     row: dict[str, object] = {"scene": bundle.name, "pos_share": round(float(truth.traversable[seen].mean()), 3)}
     tmap = load_maps_npz(out / "maps.npz")
     row["map"] = _scores(tmap, truth, seen)
+    row["hard_veto"] = _scores(hard_veto(tmap), truth, seen)
     with np.load(out / "cloud.npz") as c:
         xyz, cls, conf = c["xyz"], c["class_id"].astype(np.int64), c["confidence"].astype(np.float64)
     win = (tmap.x0, tmap.y0, *tmap.shape)
@@ -78,19 +88,22 @@ def decompose(out: Path, bundle: Path, cfg: TraversabilityConfig) -> dict[str, o
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--work", type=Path)
     ap.add_argument("--suffix", default="found-out", help="output folders are BUNDLE-SUFFIX")
+    ap.add_argument("--out", type=Path, help="one survey output (with --bundle) instead of --work")
+    ap.add_argument("--bundle", type=Path)
     args = ap.parse_args()
     cfg = TraversabilityConfig()
     rows = []
-    for out in sorted(args.work.glob(f"*-{args.suffix}")):
-        bundle = args.work / out.name[: -len(args.suffix) - 1]
+    pairs = ([(args.out, args.bundle)] if args.out is not None else
+             [(o, args.work / o.name[: -len(args.suffix) - 1]) for o in sorted(args.work.glob(f"*-{args.suffix}"))])
+    for out, bundle in pairs:
         if (out / "maps.npz").is_file() and (bundle / "groundtruth" / "terrain.npz").is_file():
             row = decompose(out, bundle, cfg)
             rows.append(row)
             print(json.dumps({k: ({q: None if x is None else round(x, 3) for q, x in v.items()}
                                   if isinstance(v, dict) else v) for k, v in row.items()}), flush=True)
-    for key in ("map", "cloud", "oracle_sem", "oracle_geo"):
+    for key in ("map", "hard_veto", "cloud", "oracle_sem", "oracle_geo"):
         vals = {k: np.mean([r[key][k] for r in rows if r[key][k] is not None])  # type: ignore[index]
                 for k in rows[0][key]} if rows else {}  # type: ignore[index]
         print(key, json.dumps({k: round(float(v), 3) for k, v in vals.items()}))
