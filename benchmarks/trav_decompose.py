@@ -2,10 +2,10 @@
 
 For each survey output (``OUT`` beside its bundle, as :mod:`benchmarks.zones_heldout_eval` leaves
 them in ``--work``) the map is scored over the seen ground-truth cells (DESIGN.md "Outputs") and
-over the seen cells the map knows (and as the hard veto of old, :func:`hard_veto`), then rebuilt from ``OUT/cloud.npz`` with the real classes, with
-each point relabelled by the true class of its cell (oracle semantics, real geometry), and from the
-true height grid with the real classes (oracle geometry).  The gap between the rows says which
-stage to fix.
+over the seen cells the map knows, and as the hard veto of old (:func:`hard_veto`); then it is
+rebuilt from ``OUT/cloud.npz`` with the real classes, with each point relabelled by the true class
+of its cell (oracle semantics, real geometry), and from the true height grid with the real classes
+(oracle geometry).  The gap between the rows says which stage to fix.
 
     python benchmarks/trav_decompose.py --work /tmp/zones_heldout [--suffix found-out]
     python benchmarks/trav_decompose.py --out OUT --bundle SURVEY   (one survey, e.g. brighton_beach)

@@ -11,8 +11,8 @@ segmentation), and :func:`mission.evaluation.evaluate_all` scores the output aga
         [--frames 16] [--overlap 0.8] [--work /tmp/zones_heldout] [--given-target]
 
 Prints one JSON row per scene (outcome, zone safety and reachability, entrance error, mIoU, the
-refusal's reason) and the totals: selected-safe, selected-UNSAFE, refused.  Bundles are kept in
-``--work`` and reused.
+refusal's reason, the Table III traversability AUC / mACC / MSE and ``trav_coverage``) and the
+totals: selected-safe, selected-UNSAFE, refused.  Bundles are kept in ``--work`` and reused.
 """
 
 from __future__ import annotations
