@@ -14,7 +14,12 @@ CPU time and peak RSS per stage (the pipeline's own figures) and the outcome:
    ortho and the report) run at this size, so their time and memory are measured.  The first
    run's reconstruction cache is reused, so the second run's reconstruct stage is cheap.
 
-    python benchmarks/bench_caliterra.py [--data ../shared/data] [--work /tmp/bench_caliterra]
+When pycolmap is installed (the ``bench`` extra), COLMAP's incremental mapper runs on the same
+photos (``bench_reconstruction``'s baseline, 640 px) and the three tracks are compared after their
+best Sim(3): ours against the GPS, COLMAP's against the GPS, and ours against COLMAP's.  Two
+independent reconstructions that agree with each other and not with the GPS say the GPS is at fault.
+
+    python benchmarks/bench_caliterra.py [--data ../shared/data] [--work /tmp/bench_caliterra] [--no-colmap]
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 #: The bounds the figures are compared with: a real survey in 3 minutes and 2 GB (issue 20).
 BOUND_S, BOUND_MB = 180.0, 2048.0
 
@@ -92,10 +98,46 @@ def _photo_consistent_bundle(src: Path, poses_csv: Path, dst: Path) -> Path:
     return dst
 
 
+def _horizontal_rms_m(a: np.ndarray, b: np.ndarray) -> float:
+    """Horizontal RMS (m) of ``a`` (n, 3) mapped onto ``b`` (n, 3) by their best Sim(3)."""
+    from perception.sim3 import umeyama
+
+    s, R, t = umeyama(a, b)
+    e = s * a @ R.T + t - b
+    return float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))))
+
+
+def _colmap_check(src: Path, poses_csv: Path) -> None:
+    """Our track, COLMAP's and the GPS against each other (see module doc)."""
+    from bench_reconstruction import _colmap, _run
+
+    from perception.sim3 import umeyama
+
+    res = _run(_colmap, str(src), 640)
+    if isinstance(res, str):
+        print(f"\n== pycolmap: {res}")
+        return
+    poses = np.loadtxt(poses_csv, delimiter=",", skiprows=1)
+    ours = dict(zip(poses[:, 0].astype(int), poses[:, 1:].reshape(-1, 4, 4)[:, :3, 3], strict=True))
+    theirs = {int(i): T[:3, 3] for i, T, ok in zip(res["index"], res["T_wc"], res["registered"], strict=True) if ok}
+    common = sorted(set(ours) & set(theirs))
+    frames = np.loadtxt(src / "frames.csv", delimiter=",", skiprows=1, usecols=(0, 1))
+    odo = np.loadtxt(src / "odometry.csv", delimiter=",", skiprows=1)
+    gps = np.stack([np.interp(frames[common, 1], odo[:, 0], odo[:, k]) for k in (1, 2, 3)], axis=1)
+    a, b = np.stack([ours[i] for i in common]), np.stack([theirs[i] for i in common])
+    s, R, t = umeyama(b, gps)
+    print(f"\n== pycolmap: {len(theirs)}/{len(res['index'])} registered in {res['wall']:.1f} s wall, "
+          f"{res['cpu']:.1f} s CPU")
+    print(f"   horizontal RMS after the best Sim(3) over {len(common)} frames: ours vs GPS "
+          f"{_horizontal_rms_m(a, gps):.2f} m, COLMAP vs GPS {_horizontal_rms_m(b, gps):.2f} m, ours vs COLMAP "
+          f"{_horizontal_rms_m(a, s * b @ R.T + t):.2f} m (in the GPS's metres)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench_caliterra"))
+    ap.add_argument("--no-colmap", action="store_true", help="skip the pycolmap cross-check")
     args = ap.parse_args()
     src = args.data / "caliterra"
     if not src.is_dir():
@@ -110,6 +152,13 @@ def main() -> int:
         shutil.rmtree(out, ignore_errors=True)
         shutil.copytree(as_recorded / "cache", out / "cache")
     _survey(consistent, out, "photo-consistent odometry (measuring every stage)")
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:
+        print("\npycolmap not installed: the cross-check is skipped (pip install -e '.[bench]')")
+        return 0
+    if not args.no_colmap:
+        _colmap_check(src, as_recorded / "poses_unscaled.csv")
     return 0
 
 
