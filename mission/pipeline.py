@@ -29,6 +29,7 @@ from perception.errors import DropzoneError, InputError, NoSafeZone, ScaleUnobse
 from perception.groundtruth import read_depth, read_label, read_poses_csv, write_poses_csv
 from perception.maps_io import save_maps_npz
 from perception.segmentation.opening_views import OpeningView, views_from
+from perception.threads import single_kernel_threads
 from perception.traversability import traversability_map
 from perception.types import Frame, MissionPlan, Reconstruction, SemanticCloud, TraversabilityMap
 from planner.zones import rank_zones
@@ -300,7 +301,7 @@ def _run_stages(
         return None
 
     # semantics + lifting to 3D
-    with run.stage("segment"):
+    with run.stage("segment"), single_kernel_threads():  # lifting and views: one thread per kernel
         cloud = _oracle_semantics(run, recon) if sem_oracle else _segment(run, recon)
         atomic.write_npz(out / "cloud.npz", xyz=cloud.xyz, class_id=cloud.class_id, instance_id=cloud.instance_id,
                          confidence=cloud.confidence)

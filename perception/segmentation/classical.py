@@ -32,6 +32,7 @@ from perception.segmentation.masks import Proposals
 from perception.segmentation.proposals import RegionProposer
 from perception.segmentation.result import N_CLASSES, SegmentationResult
 from perception.segmentation.terrain_classifier import TerrainClassifier, load_classifier
+from perception.threads import single_kernel_threads
 from perception.types import Frame, Reconstruction
 
 __all__ = ["ClassicalParams", "ClassicalBackend", "working_image", "working_images", "instance_class_probs"]
@@ -136,7 +137,13 @@ class ClassicalBackend:
     def segment(self, frames: Sequence[Frame], progress: Callable[[float], None] | None = None,
                 recon: Reconstruction | None = None) -> SegmentationResult:
         """Segment ``frames`` (all one size); a metric ``recon`` (matched by frame index) adds
-        height cues to the classifier, frames it lacks are classified by colour alone."""
+        height cues to the classifier, frames it lacks are classified by colour alone.  Every
+        numerical kernel (OpenCV, OpenBLAS, torch) runs on one thread (:mod:`perception.threads`)."""
+        with single_kernel_threads():
+            return self._segment(frames, progress, recon)
+
+    def _segment(self, frames: Sequence[Frame], progress: Callable[[float], None] | None,
+                 recon: Reconstruction | None) -> SegmentationResult:
         p = self.params
         small, indices = working_images(frames, p)
         hw = small[0].shape[:2]

@@ -34,6 +34,7 @@ from perception.backends.classical.registration import RegistrationParams, regis
 from perception.backends.classical.tracks import build_tracks
 from perception.config import ReconstructionConfig
 from perception.errors import InputError, ReconstructionFailed
+from perception.threads import single_kernel_threads
 from perception.types import CameraModel, Frame, Reconstruction
 
 __all__ = ["ClassicalParams", "reconstruct_classical", "frame_features", "pair_geometry", "open_cache",
@@ -132,7 +133,16 @@ def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: 
 
     With ``cache`` (a folder or an open cache) the features and verified pairs are looked up there first (what the live
     worker computed while capturing) and stored there when computed; the result is the same.
+    The two worker threads are the parallelism: every numerical kernel runs on one thread
+    (:mod:`perception.threads`).
     """
+    with single_kernel_threads():
+        return _reconstruct(frames, camera, config, progress, params, cache)
+
+
+def _reconstruct(frames: Sequence[Frame], camera: CameraModel, config: ReconstructionConfig | None,
+                 progress: Progress | None, params: ClassicalParams | None,
+                 cache: ReconstructionCache | Path | None) -> Reconstruction:
     cfg = config or ReconstructionConfig.model_validate({})
     prm = params or ClassicalParams()
     say = progress or (lambda f, m: None)

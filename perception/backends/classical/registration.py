@@ -141,7 +141,7 @@ def _pnp(state: SfMState, tr: Tracks, img: int, params: RegistrationParams) -> t
                                              flags=cv2.SOLVEPNP_SQPNP)
     if not ok or inl is None or len(inl) < params.min_pnp_inliers:
         return np.eye(3), np.zeros(3), 0
-    inl = inl.ravel()
+    inl = np.asarray(inl, np.int64).ravel()
     rvec, tvec = cv2.solvePnPRefineLM(obj[inl], ipt[inl], state.Kf, None, rvec, tvec)
     return cv2.Rodrigues(rvec)[0], tvec.ravel(), len(inl)
 
