@@ -13,7 +13,7 @@ import resource
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,7 @@ from perception.config import ORACLES, Config, Oracle
 from perception.errors import DropzoneError, InputError, NoSafeZone, ScaleUnobservable
 from perception.groundtruth import read_depth, read_label, read_poses_csv, write_poses_csv
 from perception.maps_io import save_maps_npz
-from perception.segmentation.opening_views import OpeningView, views_from
+from perception.segmentation.opening_views import OpeningView, view_image, view_size, views_from
 from perception.threads import single_kernel_threads
 from perception.traversability import traversability_map
 from perception.types import Frame, MissionPlan, Reconstruction, SemanticCloud, TraversabilityMap
@@ -94,18 +94,26 @@ class _Run:
 
 
 class _LazyFrames(Sequence[Frame]):
-    """Frames of a bundle decoded on access, so no stage holds every full-size image at once."""
+    """Frames of a bundle decoded on access, so no stage holds every full-size image at once.
 
-    def __init__(self, bundle: SurveyBundle, positions: list[int]) -> None:
-        self._bundle, self._positions = bundle, positions
+    ``seen(frame)``, when given, is called with each decoded frame (the segment stage keeps a
+    small copy for the opening views there, so they need not decode every frame a second time).
+    """
+
+    def __init__(self, bundle: SurveyBundle, positions: list[int],
+                 seen: Callable[[Frame], None] | None = None) -> None:
+        self._bundle, self._positions, self._seen = bundle, positions, seen
 
     def __len__(self) -> int:
         return len(self._positions)
 
     def __getitem__(self, k):  # type: ignore[override]  # int or slice, as a list
         if isinstance(k, slice):
-            return _LazyFrames(self._bundle, self._positions[k])
-        return self._bundle.load_frame(self._positions[k])
+            return _LazyFrames(self._bundle, self._positions[k], self._seen)
+        f = self._bundle.load_frame(self._positions[k])
+        if self._seen is not None:
+            self._seen(f)
+        return f
 
 
 def _ground_truth_geometry(bundle: SurveyBundle) -> Reconstruction:
@@ -172,17 +180,25 @@ def _oracle_semantics(run: _Run, recon: Reconstruction) -> SemanticCloud:
     return cloud
 
 
-def _segment(run: _Run, recon: Reconstruction) -> SemanticCloud:
+def _segment(run: _Run, recon: Reconstruction, views: dict[int, Frame]) -> SemanticCloud:
     """Segmentation backend over the registered frames, lifted with the metric reconstruction.
 
-    Per-frame class and instance maps go to ``OUT/segmentation.npz`` for evaluation.
+    Per-frame class and instance maps go to ``OUT/segmentation.npz`` for evaluation; ``views``
+    receives each frame the backend decoded, reduced to its opening view's size.
     """
     from perception.segmentation.lifting import lift_segmentation
     from perception.segmentation.registry import segment
 
     cfg = run.config.segmentation
     keep = {int(i) for i in recon.frame_indices[recon.registered]}
-    frames = _LazyFrames(run.bundle, [k for k, f in enumerate(run.bundle.frames) if f.index in keep])
+    pos = {int(i): k for k, i in enumerate(recon.frame_indices)}
+
+    def seen(f: Frame) -> None:
+        k = pos.get(int(f.index))
+        if k is not None and f.index not in views:
+            views[f.index] = replace(f, image=view_image(f.image, view_size(recon.depth[k].shape)))
+
+    frames = _LazyFrames(run.bundle, [k for k, f in enumerate(run.bundle.frames) if f.index in keep], seen)
     seg = segment(frames, cfg, progress=lambda f: run.progress("segment", 0.8 * f), recon=recon)
     atomic.write_npz(run.out / "segmentation.npz", frame_indices=seg.frame_indices, keyframes=seg.keyframes,
                      class_maps=seg.class_maps().astype(np.uint8), instance_maps=seg.instance_maps,
@@ -302,10 +318,13 @@ def _run_stages(
 
     # semantics + lifting to 3D
     with run.stage("segment"), single_kernel_threads():  # lifting and views: one thread per kernel
-        cloud = _oracle_semantics(run, recon) if sem_oracle else _segment(run, recon)
-        atomic.write_npz(out / "cloud.npz", xyz=cloud.xyz, class_id=cloud.class_id, instance_id=cloud.instance_id,
-                         confidence=cloud.confidence)
-        views = views_from(recon, _LazyFrames(b, list(range(len(b.frames)))))
+        decoded: dict[int, Frame] = {}  # frames the segmentation decoded, at their views' size
+        cloud = _oracle_semantics(run, recon) if sem_oracle else _segment(run, recon, decoded)
+        # uncompressed: float coordinates shrink by 6 % for 0.4 s of CPU
+        atomic.write_npz(out / "cloud.npz", False, xyz=cloud.xyz, class_id=cloud.class_id,
+                         instance_id=cloud.instance_id, confidence=cloud.confidence)
+        rest = [k for k, f in enumerate(b.frames) if f.index not in decoded]
+        views = views_from(recon, [*decoded.values(), *_LazyFrames(b, rest)])
         run.report["targets"], run.report["opening_candidates"] = _targets(
             cloud, target_xyz, b.meta.target_hint, config.segmentation.medoid_max_points, views)
     if stop_after == "segment":

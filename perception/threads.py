@@ -9,20 +9,27 @@ in the reconstruction), so inside them every kernel runs on one thread.
 
 :func:`single_kernel_threads` sets the loaded pools to ``n`` threads and restores them on exit.  An
 OpenBLAS is found among the shared libraries the process has loaded (``/proc/self/maps``; elsewhere
-only OpenCV and torch are set).
+only OpenCV and torch are set).  The environment variable ``DROPZONE_KERNEL_THREADS`` overrides
+``n``; ``0`` leaves the pools as they are (the previous behaviour; ``benchmarks/bench_speed.py``
+runs it as its baseline).
 """
 
 from __future__ import annotations
 
 import ctypes
 import logging
+import os
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["single_kernel_threads", "kernel_thread_counts"]
+from perception.errors import InputError
+
+__all__ = ["single_kernel_threads", "kernel_thread_counts", "ENV"]
+
+ENV = "DROPZONE_KERNEL_THREADS"
 
 log = logging.getLogger("perception.threads")
 
@@ -69,7 +76,17 @@ def kernel_thread_counts() -> dict[str, list[int]]:
 
 @contextmanager
 def single_kernel_threads(n: int = 1) -> Iterator[None]:
-    """Run the body with every loaded OpenBLAS, OpenCV and (if imported) torch at ``n`` threads."""
+    """Run the body with every loaded OpenBLAS, OpenCV and (if imported) torch at ``n`` threads
+    (``DROPZONE_KERNEL_THREADS`` when set; ``0``: as they are)."""
+    env = os.environ.get(ENV, "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise InputError(f"{ENV}={env!r} is not a whole number of threads") from None
+    if n <= 0:
+        yield
+        return
     blas = _loaded_openblas()
     before = [get() for get, _ in blas]
     cv2 = sys.modules.get("cv2")

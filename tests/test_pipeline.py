@@ -54,13 +54,35 @@ def test_stop_after_and_bad_oracle(culvert, tmp_path):
         run_survey(culvert, tmp_path / "o2", oracle="everything")  # type: ignore[arg-type]
 
 
-def test_real_cpu_backends_end_to_end(tmp_path):
+def test_real_cpu_backends_end_to_end(tmp_path, monkeypatch):
     """No oracle: classical reconstruction, egomotion scale and classical segmentation on a small
-    bundle; the metric poses must match the truth and every stage must report."""
+    bundle; the metric poses must match the truth and every stage must report.  Each frame is
+    decoded by the features and by the segmentation, not again for the opening views: they reuse
+    the segmentation's decode, reduced to their size."""
+    import mission.pipeline as pipeline
     from mission.evaluation import evaluate_all
+    from perception.bundle import SurveyBundle
     from perception.errors import DropzoneError
 
     bundle = synthesize(SynthParams(scene="field", seed=4, frames=12, width=320, height=240), tmp_path / "b")
+    decodes: list[int] = []
+    seen_by_views: list[tuple[int, ...]] = []
+    load, views_from = SurveyBundle.load_frame, pipeline.views_from
+
+    def counting_load(self, k):
+        decodes.append(k)
+        return load(self, k)
+
+    def spying_views(recon, frames, *a, **kw):
+        before = len(decodes)
+        frames = list(frames)
+        seen_by_views.extend(f.image.shape for f in frames)
+        out = views_from(recon, frames, *a, **kw)
+        assert len(decodes) == before, "the opening views decoded frames again"
+        return out
+
+    monkeypatch.setattr(SurveyBundle, "load_frame", counting_load)
+    monkeypatch.setattr(pipeline, "views_from", spying_views)
     try:
         result = run_survey(bundle, tmp_path / "out")
         stopped = result.stopped_after
@@ -75,3 +97,4 @@ def test_real_cpu_backends_end_to_end(tmp_path):
     assert m["depth_absrel"] < 0.05 and m["depth_conf_coverage"] > 0.5
     assert m["miou"] is not None and m["trav_coverage"] > 0.5
     assert stopped in ("traversability", "zones", "trajectory")
+    assert seen_by_views == [(120, 160, 3)] * 12  # every registered frame, at its depth map's size

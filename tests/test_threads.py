@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from perception.errors import InputError
 from perception.threads import kernel_thread_counts, single_kernel_threads
 
 
@@ -28,3 +29,13 @@ def test_single_kernel_threads_restores_after_an_error() -> None:
     with pytest.raises(ZeroDivisionError), single_kernel_threads():
         _ = 1 / 0
     assert kernel_thread_counts() == before
+
+
+def test_environment_zero_leaves_the_pools_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    cv2.setNumThreads(2)
+    monkeypatch.setenv("DROPZONE_KERNEL_THREADS", "0")
+    with single_kernel_threads():
+        assert kernel_thread_counts()["opencv"] == [2]
+    monkeypatch.setenv("DROPZONE_KERNEL_THREADS", "two")
+    with pytest.raises(InputError, match="DROPZONE_KERNEL_THREADS"), single_kernel_threads():
+        pass

@@ -21,7 +21,7 @@ from perception.cloud import unproject_depth
 from perception.errors import InputError
 from perception.types import Frame, Reconstruction
 
-__all__ = ["ViewParams", "OpeningView", "Blob", "views_from", "view_blobs", "probe"]
+__all__ = ["ViewParams", "OpeningView", "Blob", "views_from", "view_size", "view_image", "view_blobs", "probe"]
 
 
 @dataclass(frozen=True)
@@ -75,9 +75,26 @@ class Blob:
     contrast: float
 
 
+def view_size(depth_shape: tuple[int, ...], params: ViewParams | None = None) -> tuple[int, int]:
+    """(width, height) of the view of a frame whose depth map is ``depth_shape`` (h, w): at most ``max_px``."""
+    p = params or ViewParams()
+    h, w = depth_shape[:2]
+    s = min(1.0, (p.max_px / float(h * w)) ** 0.5)
+    return (max(8, round(w * s)), max(8, round(h * s))) if s < 1.0 else (w, h)
+
+
+def view_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``image`` (H, W, 3) at a view's ``size`` (width, height), area-resampled; as it is when already that size,
+    so a caller may pass frames it reduced with this function while decoding them for another stage."""
+    if image.shape[1::-1] == tuple(size):
+        return image
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
 def views_from(recon: Reconstruction, frames: Sequence[Frame], params: ViewParams | None = None) -> list[OpeningView]:
     """One :class:`OpeningView` per registered, metric frame of ``recon`` found in ``frames``
-    (matched by index), at most ``max_px`` pixels each."""
+    (matched by index), at most ``max_px`` pixels each.  ``frames`` may hold images already reduced
+    to :func:`view_size` by :func:`view_image` (the pipeline does it while segmentation decodes them)."""
     p = params or ViewParams()
     want = {int(i): k for k, i in enumerate(recon.frame_indices) if recon.registered[k]}
     out = []
@@ -87,14 +104,13 @@ def views_from(recon: Reconstruction, frames: Sequence[Frame], params: ViewParam
             continue
         depth, conf, K = recon.depth[k], recon.depth_conf[k], recon.K[k].astype(np.float64)
         h, w = depth.shape
-        s = min(1.0, (p.max_px / float(h * w)) ** 0.5)
-        if s < 1.0:
-            w2, h2 = max(8, round(w * s)), max(8, round(h * s))
+        w2, h2 = view_size(depth.shape, p)
+        if (w2, h2) != (w, h):
             depth = cv2.resize(depth, (w2, h2), interpolation=cv2.INTER_NEAREST)
             conf = cv2.resize(conf, (w2, h2), interpolation=cv2.INTER_NEAREST)
             K = np.diag([w2 / w, h2 / h, 1.0]) @ K
             h, w = h2, w2
-        image = cv2.resize(f.image, (w, h), interpolation=cv2.INTER_AREA)
+        image = view_image(f.image, (w, h))
         ok = (depth > 0) & (conf >= p.min_conf) & np.isfinite(depth)
         if ok.sum() < 16:
             continue

@@ -49,7 +49,9 @@ Progress = Callable[[float, str], None]
 class ClassicalParams:
     """Backend settings beyond :class:`ReconstructionConfig` (working pixels, frames)."""
 
-    max_features: int = 3000
+    #: 2000 (was 3000): a third of the SIFT and half of the matching CPU on 40 x 640x480, ATE and
+    #: depth unchanged (issue 20; benchmarks/bench_speed.py)
+    max_features: int = 2000
     min_features: int = 50
     ratio: float = 0.8
     window: int = 3

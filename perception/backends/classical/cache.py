@@ -12,7 +12,7 @@ the OpenCV version and :data:`CACHE_VERSION`).  Files are written atomically; an
 inconsistent entry is a miss, never an error.  Raw SIFT descriptors are stored as uint8 (OpenCV's
 are whole numbers), so a hit gives the same arrays a computation gives, bit for bit.
 
-Disk: per frame its keypoints, raw descriptors and working grey image (~0.6 MB at 3000 features
+Disk: per frame its keypoints, raw descriptors and working grey image (~0.5 MB at 2000 features
 and 640x480), per verified pair its inlier matches (~20 kB).
 """
 

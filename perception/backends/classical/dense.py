@@ -26,9 +26,10 @@ __all__ = ["SweepParams", "SweepResult", "plane_sweep", "choose_neighbours"]
 class SweepParams:
     """Sweep settings: plane count, ZNCC window (px, odd), neighbours used, texture floor."""
 
-    #: 32 planes with the parabolic sub-plane refinement keep depth AbsRel at ~0.002 on the synth
-    #: culvert (benchmarks/bench_reconstruction.py runs 64 as its baseline) at half the cost
-    n_planes: int = 32
+    #: 24 planes with the parabolic sub-plane refinement keep depth AbsRel at ~0.002 on the synth
+    #: culvert and the same on a photo-textured held-out scene as 32 (0.0078, coverage 0.81) for
+    #: 3/4 of the cost (issue 20); benchmarks/bench_reconstruction.py runs 64 as its baseline
+    n_planes: int = 24
     window: int = 7
     n_neighbours: int = 4
     min_std: float = 2.0  # grey levels: below this the reference patch has no texture

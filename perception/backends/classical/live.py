@@ -9,7 +9,7 @@ before the survey's length is — and stores both in the :class:`~.cache.Reconst
 with or without it.  A survey of at most ``all_pairs_up_to`` frames matches every pair: the pairs
 beyond the gaps are left to the batch run.
 
-Memory: the features of the last ``max(gaps)`` frames (16 at the defaults, ~2 MB each at 3000
+Memory: the features of the last ``max(gaps)`` frames (16 at the defaults, ~1.3 MB each at 2000
 features and 640x480), whatever the survey's length.
 """
 

@@ -35,7 +35,8 @@ class RegistrationParams:
     min_pnp_inliers: int = 25
     min_tri_angle_deg: float = 1.0
     min_init_angle_deg: float = 2.0
-    ba_max_points: int = 4000
+    #: 2000 (was 4000): the held-out photo scene's ATE 0.0572 -> 0.0575 m for 2 s less CPU (issue 20)
+    ba_max_points: int = 2000
     ba_max_nfev: int = 20
     refine_focal: bool = False
 
