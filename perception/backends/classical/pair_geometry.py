@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["PairGeometry", "verify_pair", "gric", "sampson_sq", "triangulation_angles_deg"]
+__all__ = ["PairGeometry", "verify_pair", "gric", "sampson_sq", "triangulation_angles_deg", "pose_from_essential"]
 
 
 @dataclass(frozen=True)
@@ -79,17 +79,28 @@ def gric(err_sq: np.ndarray, sigma: float, d: int, k: int, r: int = 4) -> float:
     return float(rho.sum() + n * d * np.log(r) + k * np.log(r * n))
 
 
-def triangulation_angles_deg(R: np.ndarray, t: np.ndarray, x1n: np.ndarray, x2n: np.ndarray) -> np.ndarray:
-    """Angles (deg) between the two viewing rays of normalised matches (N, 2) under (R, t)."""
+def _midpoints(R: np.ndarray, t: np.ndarray, x1n: np.ndarray, x2n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoint triangulation of normalised matches (N, 2) under ``X_j = R X_i + t``: the points
+    (N, 3) in camera i and the centre of camera j there (3,).  The 2x2 normal equations of the two
+    ray lengths are solved in closed form (vectorised; ~20x less CPU than cv2.triangulatePoints)."""
     r1 = _hom(x1n)
     r2 = _hom(x2n) @ R  # ray of camera j expressed in camera i: R^T r2
     c2 = -R.T @ t
-    # Triangulate by midpoint to get the point, then the angle between rays from both centres.
-    A = np.stack([r1, -r2], axis=2)  # (N, 3, 2)
-    ata = np.einsum("nki,nkj->nij", A, A)
-    atb = np.einsum("nki,k->ni", A, c2)
-    lam = np.linalg.solve(ata + 1e-12 * np.eye(2), atb[..., None])[..., 0]
-    X = 0.5 * (r1 * lam[:, :1] + (c2 + r2 * lam[:, 1:2]))
+    # least squares of l1 r1 - l2 r2 = c2: [[a, -b], [-b, c]] (l1, l2) = (r1.c2, -r2.c2)
+    a = np.einsum("ij,ij->i", r1, r1)
+    b = np.einsum("ij,ij->i", r1, r2)
+    c = np.einsum("ij,ij->i", r2, r2)
+    e, f = r1 @ c2, -(r2 @ c2)
+    det = a * c - b * b
+    det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+    l1, l2 = (c * e + b * f) / det, (b * e + a * f) / det
+    X = 0.5 * (r1 * l1[:, None] + (c2 + r2 * l2[:, None]))
+    return X, c2
+
+
+def triangulation_angles_deg(R: np.ndarray, t: np.ndarray, x1n: np.ndarray, x2n: np.ndarray) -> np.ndarray:
+    """Angles (deg) between the two viewing rays of normalised matches (N, 2) under (R, t)."""
+    X, c2 = _midpoints(R, t, x1n, x2n)
     v1 = X / np.linalg.norm(X, axis=1, keepdims=True)
     v2 = X - c2
     v2 /= np.linalg.norm(v2, axis=1, keepdims=True)
@@ -97,14 +108,24 @@ def triangulation_angles_deg(R: np.ndarray, t: np.ndarray, x1n: np.ndarray, x2n:
     return np.degrees(np.arccos(cos))
 
 
-def _cheiral_count(R: np.ndarray, t: np.ndarray, x1n: np.ndarray, x2n: np.ndarray) -> int:
-    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
-    P2 = np.hstack([R, t.reshape(3, 1)])
-    X = cv2.triangulatePoints(P1, P2, x1n.T.astype(np.float64), x2n.T.astype(np.float64))
-    X = X[:3] / np.where(np.abs(X[3]) < 1e-12, 1e-12, X[3])
-    z1 = X[2]
-    z2 = (R @ X + t.reshape(3, 1))[2]
-    return int(np.sum((z1 > 0) & (z2 > 0)))
+def _cheiral_count(R: np.ndarray, t: np.ndarray, x1n: np.ndarray, x2n: np.ndarray,
+                   max_depth: float = np.inf) -> int:
+    """Matches whose midpoint lies in front of both cameras (and within ``max_depth`` of each, in units of ‖t‖)."""
+    X, _ = _midpoints(R, t, x1n, x2n)
+    z1 = X[:, 2]
+    z2 = X @ R[2] + t[2]
+    return int(np.sum((z1 > 0) & (z2 > 0) & (z1 < max_depth) & (z2 < max_depth)))
+
+
+def pose_from_essential(E: np.ndarray, x1n: np.ndarray, x2n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (R, t) of ``E``'s four decompositions that puts the most matches (N, 2, normalised) in
+    front of both cameras, points farther than 50 baselines not counted (as cv2.recoverPose does;
+    its triangulation by SVD per point cost half of a pair's verification)."""
+    R1, R2, t = cv2.decomposeEssentialMat(E)
+    t = t.ravel() / max(float(np.linalg.norm(t)), 1e-12)
+    cands = [(R1, t), (R1, -t), (R2, t), (R2, -t)]
+    counts = [_cheiral_count(R, tt, x1n, x2n, max_depth=50.0) for R, tt in cands]
+    return cands[int(np.argmax(counts))]
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -171,8 +192,7 @@ def verify_pair(i: int, j: int, xy_i: np.ndarray, xy_j: np.ndarray, putative: np
         pose = _pose_from_homography(H, K, x1[inl], x2[inl], x1n[inl], x2n[inl], thr_px)
         model = "H"
     if pose is None and E is not None and E.shape == (3, 3):
-        _, R, t, _ = cv2.recoverPose(E, x1n[inl], x2n[inl], np.eye(3))
-        pose = (R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12))
+        pose = pose_from_essential(E, x1n[inl], x2n[inl])
         model = "E"
     if pose is None:
         return None
