@@ -121,9 +121,11 @@ def pose_from_essential(E: np.ndarray, x1n: np.ndarray, x2n: np.ndarray) -> tupl
     """The (R, t) of ``E``'s four decompositions that puts the most matches (N, 2, normalised) in
     front of both cameras, points farther than 50 baselines not counted (as cv2.recoverPose does;
     its triangulation by SVD per point cost half of a pair's verification)."""
-    R1, R2, t = cv2.decomposeEssentialMat(E)
-    t = t.ravel() / max(float(np.linalg.norm(t)), 1e-12)
-    cands = [(R1, t), (R1, -t), (R2, t), (R2, -t)]
+    R1, R2, t_cv = cv2.decomposeEssentialMat(E)
+    t = np.asarray(t_cv, np.float64).ravel()
+    t /= max(float(np.linalg.norm(t)), 1e-12)
+    Ra, Rb = np.asarray(R1, np.float64), np.asarray(R2, np.float64)
+    cands = [(Ra, t), (Ra, -t), (Rb, t), (Rb, -t)]
     counts = [_cheiral_count(R, tt, x1n, x2n, max_depth=50.0) for R, tt in cands]
     return cands[int(np.argmax(counts))]
 
