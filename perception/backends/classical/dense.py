@@ -124,18 +124,22 @@ def plane_sweep(ref: np.ndarray, neigh: list[np.ndarray], K: np.ndarray, R_nr: l
                                         borderMode=cv2.BORDER_REPLICATE)
                 inside = cv2.warpPerspective(ones, H, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            # in place, fewest temporaries: ZNCC = (box(ab) - mu_a mu_b) / (sd_a sd_b); 1 / sd_a per plane below
             mu_b = _box(b, win)
             var_b = cv2.sqrBoxFilter(b, cv2.CV_32F, (win, win), normalize=True, borderType=cv2.BORDER_REFLECT)
-            var_b -= mu_b * mu_b
-            cov = _box(a * b, win)
-            cov -= mu_a * mu_b
+            np.multiply(b, a, out=b)
+            cov = _box(b, win)
+            np.multiply(mu_b, mu_a, out=b)
+            cov -= b
+            np.multiply(mu_b, mu_b, out=mu_b)
+            var_b -= mu_b
             np.maximum(var_b, 1e-6, out=var_b)
-            zncc = cov * inv_sd_a
-            zncc /= np.sqrt(var_b)
-            ok = inside.astype(np.float32)
-            zncc *= ok
-            acc += zncc
-            cnt += ok
+            np.sqrt(var_b, out=var_b)
+            cov /= var_b
+            np.multiply(cov, inside, out=cov, casting="unsafe")
+            acc += cov
+            np.add(cnt, inside, out=cnt, casting="unsafe")
+        acc *= inv_sd_a
         cost[p] = np.where(cnt > 0, acc / np.maximum(cnt, 1), -1.0)
         count[p] = cnt.astype(np.uint8)
     best = np.argmax(cost, axis=0)
