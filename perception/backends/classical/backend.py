@@ -34,6 +34,7 @@ from perception.backends.classical.registration import RegistrationParams, regis
 from perception.backends.classical.tracks import build_tracks
 from perception.config import ReconstructionConfig
 from perception.errors import InputError, ReconstructionFailed
+from perception.threads import single_kernel_threads
 from perception.types import CameraModel, Frame, Reconstruction
 
 __all__ = ["ClassicalParams", "reconstruct_classical", "frame_features", "pair_geometry", "open_cache",
@@ -48,7 +49,9 @@ Progress = Callable[[float, str], None]
 class ClassicalParams:
     """Backend settings beyond :class:`ReconstructionConfig` (working pixels, frames)."""
 
-    max_features: int = 3000
+    #: 2000 (was 3000): a third of the SIFT and half of the matching CPU on 40 x 640x480, ATE and
+    #: depth unchanged (issue 20; benchmarks/bench_speed.py)
+    max_features: int = 2000
     min_features: int = 50
     ratio: float = 0.8
     window: int = 3
@@ -132,7 +135,16 @@ def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: 
 
     With ``cache`` (a folder or an open cache) the features and verified pairs are looked up there first (what the live
     worker computed while capturing) and stored there when computed; the result is the same.
+    The two worker threads are the parallelism: every numerical kernel runs on one thread
+    (:mod:`perception.threads`).
     """
+    with single_kernel_threads():
+        return _reconstruct(frames, camera, config, progress, params, cache)
+
+
+def _reconstruct(frames: Sequence[Frame], camera: CameraModel, config: ReconstructionConfig | None,
+                 progress: Progress | None, params: ClassicalParams | None,
+                 cache: ReconstructionCache | Path | None) -> Reconstruction:
     cfg = config or ReconstructionConfig.model_validate({})
     prm = params or ClassicalParams()
     say = progress or (lambda f, m: None)
