@@ -162,6 +162,12 @@ class DDTOPlanner:
         kw.setdefault("time_weight", self._w)
         sol = prob.solve(x0, hover, floors, self.limits, active=active, **kw)
         stats.append(sol.stats)
+        if not sol.stats.success and sol.stats.warm and kw.get("mode", "sum") == "sum":
+            # a warm start from an unrelated earlier plan (other zones) can stall IPOPT at its small
+            # warm-start barrier: one cold retry before zones are dropped for it (the bisection's
+            # minimax solves fail by design, so they are not retried)
+            sol = prob.solve(x0, hover, floors, self.limits, active=active, **{**kw, "warm": False})
+            stats.append(sol.stats)
         for _ in range(_FLOOR_ROUNDS):
             if not sol.stats.success:
                 return sol, floors

@@ -291,3 +291,14 @@ def test_hill_met_early_falls_back_to_minimum_effort(planner, grid):
     # then pin an unreachable altitude and the plan falls back to the fixed-horizon timing.
     plan = planner.plan_single(np.array([0.0, 0.0, 10.0]), np.zeros(3), _zone(0, [60.0, 0.0, 0.0]), grid)
     assert plan.time_weight == 0.0 and plan.stats[-1].success
+
+
+def test_a_stale_warm_start_does_not_cost_a_branch(grid):
+    # IPOPT warm-started from a plan to other zones stalled (300 iterations) on this two-zone joint
+    # solve and the planner kept only zone 0; a cold retry of a failed warm J* solve keeps both
+    planner = DDTOPlanner(CFG, k_max=3)
+    planner.plan_single(np.array([0.0, 0.0, 10.0]), np.zeros(3), _zone(0, [60.0, 0.0, 0.0]), grid)
+    planner.plan(START, np.zeros(3), [_zone(0, [60.0, 10.0, 0.0]), _zone(1, [62.0, 16.0, 0.0]),
+                                      _zone(2, [56.0, 4.0, 0.5])], grid)
+    plan = planner.plan(START, np.zeros(3), [_zone(0, [40.0, -20.0, 0.0]), _zone(1, [44.0, -22.0, 0.0])], grid)
+    assert [z.rank for z in plan.zones] == [0, 1] and not plan.dropped
