@@ -157,3 +157,19 @@ def test_a_long_dark_ditch_is_a_strip_not_an_entrance() -> None:
     z2[shaft], cls2[shaft] = -0.5, OPENING
     found, _ = best_opening(_cloud(xy, z2, cls2), max_points=2000)
     assert found is not None
+
+
+def test_a_shaft_the_stereo_smoothed_into_a_bowl_is_judged_on_its_floor() -> None:
+    """Plane-sweep depth smooths a 1.4 m shaft towards its rim (the matching window straddles it):
+    its points form a bowl 0.6 m deep at the centre, 0.05 m at the edge.  The void is the bowl's low
+    part (its 25th percentile: 0.33 m down); its median point (0.21 m down) would call it flat ground."""
+    xy, z = _ground()
+    cls = np.full(len(z), GRASS)
+    r = np.hypot(xy[:, 0] - 1.0, xy[:, 1] + 2.0)
+    bowl = r <= 0.75
+    z[bowl], cls[bowl] = -0.05 - 0.55 * (1.0 - r[bowl] / 0.75), OPENING
+    found, judged = best_opening(_cloud(xy, z, cls), max_points=2000)
+    assert found is not None, judged[0].verdict
+    assert found.recess_m > 0.3 and found.enclosure == 1.0
+    median, judged = best_opening(_cloud(xy, z, cls), 2000, OpeningParams(floor_percentile=50.0))
+    assert median is None and "not a void" in judged[0].verdict

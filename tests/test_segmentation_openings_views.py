@@ -26,9 +26,11 @@ def _height(x: np.ndarray, y: np.ndarray, shaft: tuple[float, float, float] | No
 
 
 def _views(centres: list[tuple[float, float]], shaft: tuple[float, float, float] | None,
-           dark: tuple[float, float, float] | None, alt: float = 30.0, bars: bool = False):
-    """Nadir frames over flat textured grass at ``alt`` m (GSD alt / 200 m): ``shaft`` (x, y, half)
-    is 0.8 m deep; ``dark`` (x, y, half) is painted dark (or with bright bars when ``bars``)."""
+           dark: tuple[float, float, float] | None, alt: float = 30.0, bars: bool = False,
+           height=None, dark_grey: float = 25.0):  # type: ignore[no-untyped-def]
+    """Nadir frames over textured grass at ``alt`` m (GSD alt / 200 m), flat or of ``height(x, y)``:
+    ``shaft`` (x, y, half) is 0.8 m deep; ``dark`` (x, y, half) is painted ``dark_grey`` (or with
+    bright bars when ``bars``)."""
     rng = np.random.default_rng(5)
     K = np.array([[F_PX, 0, (W - 1) / 2], [0, F_PX, (H - 1) / 2], [0, 0, 1]])
     u, v = np.meshgrid(np.arange(W), np.arange(H))
@@ -39,14 +41,14 @@ def _views(centres: list[tuple[float, float]], shaft: tuple[float, float, float]
         T[:3, 3] = (cx, cy, alt)
         x = cx + (u - K[0, 2]) / F_PX * alt
         y = cy - (v - K[1, 2]) / F_PX * alt
-        depths.append((alt - _height(x, y, shaft)).astype(np.float32))
+        depths.append((alt - (_height(x, y, shaft) if height is None else height(x, y))).astype(np.float32))
         img = np.clip(rng.normal(120, 12, (H, W, 3)), 0, 255)
         if dark is not None:
             m = (np.abs(x - dark[0]) <= dark[2]) & (np.abs(y - dark[1]) <= dark[2])
             if bars:
                 img[m] = np.where((np.floor((x[m] - dark[0]) / 0.3) % 2 == 0)[:, None], 230.0, 60.0)
             else:
-                img[m] = 25.0
+                img[m] = dark_grey
         frames.append(Frame(i, 0.5 * i, img.astype(np.uint8)))
         Ts.append(T)
     n = len(centres)
@@ -55,10 +57,10 @@ def _views(centres: list[tuple[float, float]], shaft: tuple[float, float, float]
     return views_from(recon, frames)
 
 
-def _cloud(shaft: tuple[float, float, float] | None, labelled: bool) -> SemanticCloud:
+def _cloud(shaft: tuple[float, float, float] | None, labelled: bool, height=None) -> SemanticCloud:  # type: ignore[no-untyped-def]
     g = np.arange(-12.0, 12.0, 0.1)
     x, y = (a.ravel() for a in np.meshgrid(g, g))
-    z = _height(x, y, shaft)
+    z = _height(x, y, shaft) if height is None else height(x, y)
     cls = np.full(len(z), GRASS)
     if labelled and shaft is not None:
         cls[z < -0.5] = OPENING
@@ -113,6 +115,32 @@ def test_a_dark_patch_on_flat_ground_seen_by_every_frame_is_no_opening() -> None
     assert found is None
     near = [e for e in judged if np.hypot(*(e.target.xyz[:2] - patch[:2])) < 0.5]
     assert near and "not a void" in near[0].verdict and near[0].frames_dark == 3
+
+
+def _embankment(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """An embankment rising 1:1 north of y = 0 with a culvert mouth (1.6 m wide) cut 2.8 m into it."""
+    z = np.clip(y, 0.0, 3.0)
+    z[(np.abs(x) <= 0.8) & (y > -0.3) & (y < 2.8)] = -0.1
+    return z
+
+
+MOUTH = (0.0, 1.3, 0.8)
+
+
+def test_a_dark_mouth_in_an_embankment_the_classifier_missed_is_found_from_the_frames() -> None:
+    """Open on its downhill side, a culvert mouth is no shaft; recessed an entrance's height into
+    the slope and clearly dark in every frame, it is an entrance; painted barely dark, it is not."""
+    cloud = _cloud(None, labelled=False, height=_embankment)
+    centres = [(0.0, -1.0), (2.0, -1.0), (4.0, -1.0)]
+    found, judged = best_opening(cloud, 5000, views=_views(centres, None, MOUTH, height=_embankment))
+    assert found is not None, [e.verdict for e in judged]
+    assert found.target.method == "views" and 0.6 <= found.enclosure < 0.85 and found.recess_m >= 1.0
+    assert np.hypot(*(found.target.xyz[:2] - MOUTH[:2])) < 0.5
+    shaft_only, judged = best_opening(cloud, 5000, views=_views(centres, None, MOUTH, height=_embankment),
+                                      params=_params(min_recess_mouth_m=5.0))
+    assert shaft_only is None and any("no shaft" in e.verdict for e in judged)
+    faint, judged = best_opening(cloud, 5000, views=_views(centres, None, MOUTH, height=_embankment, dark_grey=70.0))
+    assert faint is None and any("clearly dark" in e.verdict for e in judged), [e.verdict for e in judged]
 
 
 def test_blob_sizes_scale_with_the_ground_sample_distance() -> None:

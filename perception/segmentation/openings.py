@@ -11,8 +11,13 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   on its open sides and a shadow at a wall's foot on the flat ground before it; a shaft scores 1,
   a culvert mouth recessed into an embankment about 3/4, a dark patch on flat ground 0; or a dark
   face: a classifier cluster spanning ``min_face_m``..``max_face_m`` of height (a mouth seen down
-  its face) with ground rising on ``min_slope_share`` of the sectors.  A candidate only the frames
-  found must be a shaft (``min_enclosure_views``, ``min_recess_views_m``);
+  its face) with ground rising on ``min_slope_share`` of the sectors.  The void's height is the
+  ``floor_percentile`` of its points, not their median: plane-sweep stereo smooths a 1 m void
+  towards its rim (its matching window straddles it), so the real reconstruction sees a bowl
+  whose median lies on its side.  A candidate only the frames found must be a shaft
+  (``min_enclosure_views``, ``min_recess_views_m``) or a mouth recessed ``min_recess_mouth_m``
+  (an entrance's height) into a slope, enclosed on ``min_enclosure`` and clearly dark
+  (``min_image_mouth``): a recess open on one side is common in rough ground;
 * **vetoes**: vehicle points close around it; well above the local ground and no face in a slope
   (a roof or vehicle top); points spanning over ``max_face_m`` of height (a tree); a long strip
   (``max_strip_m``, ``max_aspect``: a ditch the classifier took for an opening); a side below
@@ -71,6 +76,9 @@ class OpeningParams:
     #: a candidate only the frames found (no classifier support) must be a shaft: enclosed all round
     min_enclosure_views: float = 0.85
     min_recess_views_m: float = 0.5
+    #: ... or a mouth recessed this deep into a slope (enclosed on ``min_enclosure``), clearly dark
+    min_recess_mouth_m: float = 1.0
+    min_image_mouth: float = 0.6
     min_face_m: float = 0.8
     max_face_m: float = 2.5
     min_slope_share: float = 0.25
@@ -86,6 +94,8 @@ class OpeningParams:
     min_consistency: float = 0.5
     grate_min: float = 0.35
     min_confidence: float = 0.3
+    #: the void's floor: this height percentile of its points (its median lies on a smoothed bowl's side)
+    floor_percentile: float = 25.0
     view: ViewParams = field(default_factory=ViewParams)
 
     def __post_init__(self) -> None:
@@ -94,7 +104,8 @@ class OpeningParams:
                              f"{self.ring_m}, {self.ground_radius_m}")
         if (self.link_m <= 0 or self.min_points < 1 or not 0 <= self.min_confidence <= 1 or self.min_frames < 1
                 or not 0 <= self.min_consistency <= 1 or self.min_pixels < 0
-                or not 0 < self.min_face_m < self.max_face_m):
+                or not 0 < self.min_face_m < self.max_face_m or not 0 <= self.floor_percentile <= 100
+                or not 0 <= self.min_image_mouth <= 1):
             raise InputError(f"opening params: invalid {self}")
 
 
@@ -224,8 +235,9 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         scores = None
         classified = float(np.mean(np.where(cloud.class_id[members] == OPENING, cloud.confidence[members], 0.0)))
     vals, cnt = np.unique(cloud.instance_id[members], return_counts=True)
-    # a blob's disk also holds its rim: the void is its low part
-    z_open = float(np.median(xyz[:, 2]) if c.centre is None else np.percentile(xyz[:, 2], 25))
+    # the void is the candidate's low part: a blob's disk also holds its rim, and stereo depth
+    # smooths a void towards its rim (the matching window straddles it)
+    z_open = float(np.percentile(xyz[:, 2], p.floor_percentile))
     near = np.asarray(index.tree.query_ball_point(rep[:2], p.ring_m[1]), dtype=np.int64)
     d = np.linalg.norm(cloud.xyz[near, :2] - rep[:2], axis=1)
     own = cloud.class_id[near] == OPENING if c.centre is None else d <= c.radius_m
@@ -268,11 +280,12 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         elif enclosure < p.min_enclosure and not is_face:
             verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                        f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
-        elif c.centre is not None and (enclosure < p.min_enclosure_views or recess < p.min_recess_views_m):
+        elif c.centre is not None and _views_geometry(enclosure, recess, p) is None:
             short = [f"enclosure {enclosure:.0%} < {p.min_enclosure_views:.0%}"] if enclosure < p.min_enclosure_views \
                 else []
             short += [f"recess {recess:.2f} m < {p.min_recess_views_m:.2f} m"] if recess < p.min_recess_views_m else []
-            verdict = f"seen only by the frames, and no shaft: {', '.join(short)}"
+            verdict = (f"seen only by the frames, and no shaft ({', '.join(short)}) nor a mouth recessed "
+                       f"{p.min_recess_mouth_m:.1f} m into a slope")
     if views and verdict is None:
         dark, seen, image = _vote(views, c, rep, p)
     else:  # rejected on geometry: the frames are not asked; their blobs are reported
@@ -289,6 +302,9 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     elif views and dark < p.min_frames and enclosure < p.min_enclosure:
         verdict = (f"dark in {dark} frame only: weak evidence, which needs a void enclosed on "
                    f"{p.min_enclosure:.0%} of its sides, not a face (enclosure {enclosure:.0%})")
+    elif c.centre is not None and _views_geometry(enclosure, recess, p) == "mouth" and image < p.min_image_mouth:
+        verdict = (f"a mouth only the frames found must look clearly dark: image {image:.2f} < "
+                   f"{p.min_image_mouth:.2f}")
     elif conf < p.min_confidence:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
     else:
@@ -296,6 +312,18 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
     return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
                            side, dark, seen, image)
+
+
+def _views_geometry(enclosure: float, recess_m: float, p: OpeningParams) -> str | None:
+    """The geometry of a candidate only the frames found: ``shaft`` (enclosed nearly all round),
+    ``mouth`` (recessed into a slope as deep as an entrance the UGV fits is tall: a culvert in an
+    embankment, open on its downhill side) or None.  A recess open on one side is common in rough
+    ground (gaps between boulders), so a mouth must also look clearly dark (``min_image_mouth``)."""
+    if enclosure >= p.min_enclosure_views and recess_m >= p.min_recess_views_m:
+        return "shaft"
+    if enclosure >= p.min_enclosure and recess_m >= p.min_recess_mouth_m:
+        return "mouth"
+    return None
 
 
 def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
