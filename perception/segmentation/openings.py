@@ -34,8 +34,9 @@ Appearance = 1 - (1 - classifier) (1 - image) (either may carry it, both raise i
 appearance x (0.5 + 0.5 x geometric score) x consistency (agreeing / seeing frames, halved for one
 frame; 1 without views).  A candidate is credible when it passes all of the above and reaches
 ``min_confidence``; the thresholds were set on benchmarks/bench_openings.py (photo-textured and
-procedural scenes with and without an opening, brighton_beach).  With none credible the caller
-refuses ("no target") unless the user gave one.
+procedural scenes with and without an opening, brighton_beach; oracle geometry) and checked with
+the real CPU reconstruction in benchmarks/zones_heldout_eval.py (figures in the README's
+"Openings").  With none credible the caller refuses ("no target") unless the user gave one.
 """
 
 from __future__ import annotations
