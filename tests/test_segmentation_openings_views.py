@@ -266,3 +266,13 @@ def test_bad_view_and_opening_params_are_refused() -> None:
         _params(min_face_m=3.0)  # above max_face_m
     with pytest.raises(InputError):
         ViewParams(min_size_m=5.0)  # above max_size_m
+
+
+def test_a_mouth_is_recessed_below_the_ground_not_below_walls_and_roofs() -> None:
+    from perception.segmentation.openings import OpeningParams, _views_geometry
+
+    p = OpeningParams()
+    assert _views_geometry(0.9, 0.6, 0.6, p) == "shaft"
+    assert _views_geometry(0.7, 1.3, 1.2, p) == "mouth"  # a culvert in an embankment
+    assert _views_geometry(0.7, 1.3, 0.3, p) is None  # a dark nook whose ring is high only with roofs
+    assert _views_geometry(0.5, 1.3, 1.2, p) is None  # open on half its sides

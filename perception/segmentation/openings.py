@@ -252,6 +252,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     ring = near[(d >= inner) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
     recess = relief = enclosure = face = above = geometric = 0.0
     is_face = False
+    views_kind: str | None = None
     # the frames must resolve it: a dark spot under min_pixels across is texture or noise
     min_side = max(p.min_side_m, p.min_pixels * float(np.median([v.gsd_m for v in views]))) if views else p.min_side_m
     verdict: str | None = None
@@ -259,10 +260,13 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         verdict = "too few points around it to judge"
     else:
         zr = cloud.xyz[ring, 2]
+        not_ground = np.isin(cloud.class_id[ring], _NOT_GROUND)
         recess = float(np.median(zr) - z_open)
         relief = float(np.percentile(zr, 90) - np.percentile(zr, 10))
-        enclosure = _enclosure(cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND), z_open - rep[2],
-                               p.min_rise_m)
+        enclosure = _enclosure(cloud.xyz[ring] - rep, not_ground, z_open - rep[2], p.min_rise_m)
+        # a mouth is recessed into the ground (an embankment), not among walls and roofs
+        recess_ground = float(np.median(zr[~not_ground]) - z_open) if (~not_ground).any() else 0.0
+        views_kind = _views_geometry(enclosure, recess, recess_ground, p)
         face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
         above = float(z_open - np.percentile(cloud.xyz[ground, 2], 10)) if len(ground) else 0.0
         # a face needs the classifier too: a dark disk on any slope spans height
@@ -281,12 +285,12 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         elif enclosure < p.min_enclosure and not is_face:
             verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                        f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
-        elif c.centre is not None and _views_geometry(enclosure, recess, p) is None:
+        elif c.centre is not None and views_kind is None:
             short = [f"enclosure {enclosure:.0%} < {p.min_enclosure_views:.0%}"] if enclosure < p.min_enclosure_views \
                 else []
             short += [f"recess {recess:.2f} m < {p.min_recess_views_m:.2f} m"] if recess < p.min_recess_views_m else []
             verdict = (f"seen only by the frames, and no shaft ({', '.join(short)}) nor a mouth recessed "
-                       f"{p.min_recess_mouth_m:.1f} m into a slope")
+                       f"{p.min_recess_mouth_m:.1f} m into a slope (ground {recess_ground:.2f} m)")
     if views and verdict is None:
         dark, seen, image = _vote(views, c, rep, p)
     else:  # rejected on geometry: the frames are not asked; their blobs are reported
@@ -303,7 +307,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     elif views and dark < p.min_frames and enclosure < p.min_enclosure:
         verdict = (f"dark in {dark} frame only: weak evidence, which needs a void enclosed on "
                    f"{p.min_enclosure:.0%} of its sides, not a face (enclosure {enclosure:.0%})")
-    elif c.centre is not None and _views_geometry(enclosure, recess, p) == "mouth" and image < p.min_image_mouth:
+    elif c.centre is not None and views_kind == "mouth" and image < p.min_image_mouth:
         verdict = (f"a mouth only the frames found must look clearly dark: image {image:.2f} < "
                    f"{p.min_image_mouth:.2f}")
     elif conf < p.min_confidence:
@@ -315,14 +319,15 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
                            side, dark, seen, image)
 
 
-def _views_geometry(enclosure: float, recess_m: float, p: OpeningParams) -> str | None:
+def _views_geometry(enclosure: float, recess_m: float, recess_ground_m: float, p: OpeningParams) -> str | None:
     """The geometry of a candidate only the frames found: ``shaft`` (enclosed nearly all round),
-    ``mouth`` (recessed into a slope as deep as an entrance the UGV fits is tall: a culvert in an
-    embankment, open on its downhill side) or None.  A recess open on one side is common in rough
-    ground (gaps between boulders), so a mouth must also look clearly dark (``min_image_mouth``)."""
+    ``mouth`` (recessed below the ground around it, walls and roofs left out, as deep as an
+    entrance the UGV fits is tall: a culvert in an embankment, open on its downhill side) or None.
+    A recess open on one side is common in rough ground (gaps between boulders), so a mouth must
+    also look clearly dark (``min_image_mouth``)."""
     if enclosure >= p.min_enclosure_views and recess_m >= p.min_recess_views_m:
         return "shaft"
-    if enclosure >= p.min_enclosure and recess_m >= p.min_recess_mouth_m:
+    if enclosure >= p.min_enclosure and recess_ground_m >= p.min_recess_mouth_m:
         return "mouth"
     return None
 
