@@ -11,6 +11,12 @@ survey uses (``ClassicalParams.scale_for``: 370x208).  Several models are scored
 so the shipped model is the baseline; the classifier's own time per frame (descriptors, patches,
 network; proposals excluded) is printed for each.
 
+Bundles are scored two ways: *pooled* (one confusion over all bundles' pixels) and *per bundle*
+(the mean of each bundle's own mIoU).  A survey (``dropzone evaluate``) scores one bundle, so the
+per-bundle mean is the figure to compare a survey's ``miou`` with; pooling lets a class that is
+rare in one bundle (a car of a few hundred pixels) borrow its IoU from the bundles where it is
+large, and reads 0.05–0.13 higher on the held-out sets.
+
     python benchmarks/eval_terrain_confusion.py --model old=/tmp/old.pt --model new=weights.pt \
         --bundles B1 B2 --brighton ../shared/data/brighton_beach --md OUT.md
 """
@@ -68,6 +74,12 @@ def bundle_confusion(clf: TerrainClassifier, bundles: list[str], params: Classic
             ok = truth > 0
             conf += np.bincount(truth[ok].astype(np.int64) * C + pred[ok], minlength=C * C).reshape(C, C)
     return conf
+
+
+def per_bundle_miou(confs: list[np.ndarray]) -> float:
+    """Mean of each bundle's own mIoU (what a survey of that bundle is scored), NaN for none."""
+    vals = [m for m in (miou(c)[0] for c in confs) if np.isfinite(m)]
+    return float(np.mean(vals)) if vals else float("nan")
 
 
 def brighton_confusion(clf: TerrainClassifier, root: Path, params: ClassicalParams, runtime_scale: bool = False
@@ -136,9 +148,12 @@ def main() -> int:
         name, path = spec.split("=", 1)
         clf = load_classifier(path)
         if a.bundles:
-            c = bundle_confusion(clf, a.bundles, params)
-            parts.append(markdown(f"{name} on held-out photo-textured bundles ({len(a.bundles)})", c))
-            print(name, "held-out mIoU", round(miou(c)[0], 3), flush=True)
+            confs = [bundle_confusion(clf, [b], params) for b in a.bundles]
+            c = np.sum(confs, axis=0)
+            per = per_bundle_miou(confs)
+            parts.append(markdown(f"{name} on held-out photo-textured bundles ({len(a.bundles)})", c)
+                         + f"\nmean of the per-bundle mIoU (as a survey is scored): {per:.3f}\n")
+            print(name, "held-out mIoU pooled", round(miou(c)[0], 3), "per bundle", round(per, 3), flush=True)
         if a.brighton:
             for runtime, label in ((False, "640x360"), (True, "survey scale 370x208")):
                 c = brighton_confusion(clf, Path(a.brighton), params, runtime)
