@@ -15,7 +15,7 @@ Bundles are scored two ways: *pooled* (one confusion over all bundles' pixels) a
 (the mean of each bundle's own mIoU).  A survey (``dropzone evaluate``) scores one bundle, so the
 per-bundle mean is the figure to compare a survey's ``miou`` with; pooling lets a class that is
 rare in one bundle (a car of a few hundred pixels) borrow its IoU from the bundles where it is
-large, and reads 0.05–0.13 higher on the held-out sets.
+large (seeds 200–202: 0.552 pooled, 0.423 per bundle; seeds 203–205: 0.468, 0.471).
 
     python benchmarks/eval_terrain_confusion.py --model old=/tmp/old.pt --model new=weights.pt \
         --bundles B1 B2 --brighton ../shared/data/brighton_beach --md OUT.md
