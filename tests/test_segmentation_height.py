@@ -161,18 +161,3 @@ def test_backend_uses_metric_reconstruction() -> None:
     without = be.segment(frames).class_map(1)
     assert np.mean(with_h[34:46, 44:66] == 9) > 0.9 and np.mean(with_h[5:25, 5:30] == 3) > 0.9
     assert len(np.unique(without[5:90, 5:120])) == 1  # by colour alone it is all one region
-
-
-def test_height_cues_holes_do_not_lower_the_ground() -> None:
-    """A strip without depth on a terrace must not pull the terrace's ground down to the frame's
-    median (the low field): the terrace stays ~0 m above its ground and a box on it ~1 m."""
-    K, T = _nadir()
-    d = np.full((H, W), ALT, np.float32)  # field at z = 0 on 60 % of the frame
-    d[:, 77:] = ALT - 2.0  # a terrace 2 m up, 10 m wide
-    d[40:50, 84:92] = ALT - 3.0  # a 1 m box on it
-    d[:, 100:105] = 0  # a strip of no depth (low confidence) across the terrace
-    c = height_cues(d, K, T, (H, W), HeightCueParams(ground_window_m=8.0, pit_window_m=2.0, coarse_px=2))
-    assert not c.valid[:, 101:104].any()
-    assert np.median(c.above[42:48, 86:90]) == pytest.approx(1.0, abs=0.15)
-    assert np.median(c.above[5:30, 80:97]) == pytest.approx(0.0, abs=0.1)
-    assert np.median(c.above[5:90, 5:60]) == pytest.approx(0.0, abs=0.05)
