@@ -101,7 +101,9 @@ def test_survey_log_replays_every_frame_with_its_timing(sitl_data):
     t_log = np.array([r.t_s for r in records]) - records[0].t_s
     t_rx = np.array([t for t, _ in rx.packets])
     slope, icpt = np.polyfit(t_log, t_rx, 1)
-    assert slope == pytest.approx(1.0 / rate, rel=0.01)
+    # 2 % slower was seen beside two busy loops (11782 messages in 5.3 s); a replay without pacing
+    # or at another rate is far outside 3 %
+    assert slope == pytest.approx(1.0 / rate, rel=0.03)
     resid = np.abs(t_rx - (icpt + slope * t_log))
     # unloaded: 99 % within 1 ms; the bounds leave room for a busy CI machine (2 shared cores)
     assert np.median(resid) < 0.01 and np.percentile(resid, 90) < 0.05
