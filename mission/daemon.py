@@ -99,11 +99,13 @@ Pipeline = Callable[..., Any]
 
 
 def default_pipeline(bundle_dir: Path, out_dir: Path, config: Config, oracle: str | None = None,
-                     progress: Callable[[str, float], None] | None = None, live: dict[str, Any] | None = None) -> Any:
+                     progress: Callable[[str, float], None] | None = None, live: dict[str, Any] | None = None,
+                     outputs: bool = True) -> Any:
     """:func:`mission.pipeline.run_survey`, imported in the worker process only."""
     from mission.pipeline import run_survey
 
-    return run_survey(bundle_dir, out_dir, config, oracle=oracle, progress=progress, live=live)  # type: ignore[arg-type]
+    return run_survey(bundle_dir, out_dir, config, oracle=oracle, progress=progress,  # type: ignore[arg-type]
+                      live=live, outputs=outputs)
 
 
 def request_from_command(msg: Any) -> SurveyRequest:
@@ -713,7 +715,7 @@ class SurveyDaemon:
         await self._refill_standby()  # a no-op while the standby is alive
         worker, self._standby = self._standby, None
         if worker is not None:
-            worker.send((bundle_dir, out_dir, self.config, self.oracle, {}))
+            worker.send((bundle_dir, out_dir, self.config, self.oracle, {"outputs": False}))
         return worker
 
     async def _process(self, live: Worker | None, bundle_dir: Path, out_dir: Path,
@@ -727,6 +729,7 @@ class SurveyDaemon:
                                        stage_budget_s=self.cfg.stage_budget_s)
         from mission.live import collect
 
+        kwargs["outputs"] = False  # the live path's pipeline is run_survey: outputs after the upload
         result, summary["live"] = await collect(live, self.pipeline, args, kwargs, on_progress=on_progress,
                                                 stage_budget_s=self.cfg.stage_budget_s)
         if summary["live"].get("mode") == "batch":
@@ -828,6 +831,29 @@ class SurveyDaemon:
                 await live.close()
             self._start_refill()
         plan_ready = time.monotonic()
+        try:
+            done = await self._deliver(result, request, survey_id, summary, cap, plan_ready)
+        finally:
+            await self._deferred_outputs(result)
+        m.finish(summary, done)
+
+    async def _deferred_outputs(self, result: Any) -> None:
+        """The figures and report.html the live worker left for after the upload (in a thread:
+        the event loop keeps serving the link); a failure is logged, never the survey's."""
+        if not (result.report.get("outputs") or {}).get("deferred"):
+            return
+        from mission.pipeline import write_survey_outputs
+
+        try:
+            await asyncio.to_thread(write_survey_outputs, result, self.config)
+        except Exception as exc:  # noqa: BLE001 - the mission is already decided
+            log.warning("survey outputs in %s failed: %s: %s", result.out_dir, type(exc).__name__, exc)
+
+    async def _deliver(self, result: Any, request: SurveyRequest, survey_id: int, summary: dict[str, Any],
+                       cap: Any, plan_ready: float) -> str:
+        """Mission items from the plan, uploaded, verified and (if asked) started; what the survey
+        finished with."""
+        m, link, cfg = self.machine, self.link, self.cfg
         self.last_result = result
         summary["stopped_after"] = result.stopped_after
         summary["report"] = {k: result.report.get(k) for k in ("selected_zone", "timings_s", "scale")
@@ -837,16 +863,14 @@ class SurveyDaemon:
         if result.plan is None:
             if request.upload:
                 raise InputError(f"no mission plan: pipeline stopped after {result.stopped_after!r}")
-            m.finish(summary, f"no mission: pipeline stopped after {result.stopped_after}")
-            return
+            return f"no mission: pipeline stopped after {result.stopped_after}"
         origin = result.origin or link.origin
         if origin is None:
             raise InputError("no vehicle origin (GPS_GLOBAL_ORIGIN not received, none in the bundle)")
         items, include_home, flavour = self._items(result.plan, origin)
         summary["mission"] = {"items": len(items), "action": cfg.deploy_action}
         if not request.upload:
-            m.finish(summary, f"mission of {len(items)} items planned; upload not requested")
-            return
+            return f"mission of {len(items)} items planned; upload not requested"
         m.advance(SurveyState.UPLOADING, f"uploading {len(items)} items", "upload")
         client = MissionClient(link, cfg.upload_item_timeout_s, cfg.upload_retries, cfg.on_upload_failure)
         report = await client.upload_and_verify(items, skip_home=include_home)
@@ -864,5 +888,5 @@ class SurveyDaemon:
         if request.start:
             await client.start(flavour)
             summary["started"] = True
-        m.finish(summary, f"mission of {len(items)} items uploaded and verified")
+        return f"mission of {len(items)} items uploaded and verified"
 

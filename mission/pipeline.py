@@ -8,6 +8,7 @@ Everything the run produces is written under ``out_dir`` atomically.
 
 from __future__ import annotations
 
+import json
 import logging
 import resource
 import time
@@ -35,7 +36,7 @@ from perception.types import Frame, MissionPlan, Reconstruction, SemanticCloud, 
 from planner.zones import rank_zones
 from planner.zones_io import write_zones_geojson, zone_settings, zones_report
 
-__all__ = ["SurveyResult", "run_survey", "ORACLES", "Progress"]
+__all__ = ["SurveyResult", "run_survey", "write_survey_outputs", "ORACLES", "Progress"]
 
 log = logging.getLogger("dropzone.pipeline")
 
@@ -251,6 +252,7 @@ def run_survey(
     target_xyz: tuple[float, float, float] | None = None,
     stop_after: str | None = None,
     live: dict[str, Any] | None = None,
+    outputs: bool = True,
 ) -> SurveyResult:
     """Run the whole offline pipeline on a survey bundle and write ``out_dir``.
 
@@ -259,7 +261,10 @@ def run_survey(
     missing; tests use it to time a prefix).  Raises the stage's :class:`DropzoneError`.
     Per-frame reconstruction work is cached in ``out_dir/cache`` and reused from there (what
     the daemon's live worker computed during the capture, :mod:`mission.live`); ``live`` is what
-    that worker reports (``report["live"]``; ``{"mode": "batch"}`` without one).
+    that worker reports (``report["live"]``; ``{"mode": "batch"}`` without one).  With ``outputs``
+    False the figures, report.html and exports are left to :func:`write_survey_outputs` (the
+    daemon writes them after the upload: the vehicle need not wait for them); a run that raises
+    writes them at once.
     """
     config = config or Config()
     if oracle is not None and oracle not in ORACLES:
@@ -287,9 +292,25 @@ def run_survey(
         raise
     finally:
         run.report["stopped_after"] = run.stopped
+        defer = not outputs and "error" not in run.report  # a refusal is not uploaded: its outputs now
+        if defer:
+            run.report["outputs"] = {"deferred": "written after the upload"}
         atomic.write_json(out / "report.json", run.report)
-        _write_outputs(run, plan)
+        if not defer:
+            _write_outputs(out, run.report, b, plan, config, run.progress)
     return SurveyResult(out, run.report, plan, b.meta.origin, run.stopped, ddto=run.ddto)
+
+
+def write_survey_outputs(result: SurveyResult, config: Config | None = None) -> None:
+    """The figures, report.html and exports of a run made with ``outputs=False``; report.json is
+    re-read (the daemon adds the latency to it after the upload) and updated."""
+    bundle = read_bundle(result.report["inputs"]["bundle"], odometry_loader=read_tlog_odometry)
+    try:
+        report = json.loads((result.out_dir / "report.json").read_text())
+    except (OSError, ValueError):
+        report = dict(result.report)
+    report.pop("outputs", None)
+    _write_outputs(result.out_dir, report, bundle, result.plan, config or Config(), lambda stage, fraction: None)
 
 
 def _run_stages(
@@ -364,21 +385,22 @@ def _run_stages(
         return _plan_trajectory(run, tmap, selection)
 
 
-def _write_outputs(run: _Run, plan: MissionPlan | None) -> None:
-    """Figures, report.html and exports (mission/outputs.py); a failure there never fails the survey."""
+def _write_outputs(out: Path, report: dict[str, Any], bundle: SurveyBundle, plan: MissionPlan | None,
+                   config: Config, progress: Progress) -> None:
+    """Figures, report.html and exports (mission/outputs.py) into ``out``, their fields into
+    ``report`` and report.json; a failure there never fails the survey."""
     from mission.outputs import write_outputs
 
-    run.progress("report", 0.0)
+    progress("report", 0.0)
     try:
-        files = write_outputs(run.out, run.report, bundle=run.bundle, plan=plan, origin=run.bundle.meta.origin,
-                              config=run.config)
+        files = write_outputs(out, report, bundle=bundle, plan=plan, origin=bundle.meta.origin, config=config)
     except Exception as exc:  # noqa: BLE001 - the survey's results are already on disk
         log.warning("report outputs failed: %s: %s", type(exc).__name__, exc, exc_info=True)
-        run.report["outputs"] = {"error": f"{type(exc).__name__}: {exc}"}
+        report["outputs"] = {"error": f"{type(exc).__name__}: {exc}"}
     else:
-        run.report.update(files.report_fields)
-    atomic.write_json(run.out / "report.json", run.report)
-    run.progress("report", 1.0)
+        report.update(files.report_fields)
+    atomic.write_json(out / "report.json", report)
+    progress("report", 1.0)
 
 
 def _plan_trajectory(run: _Run, tmap: TraversabilityMap, selection: Any) -> MissionPlan:

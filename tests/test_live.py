@@ -44,9 +44,12 @@ def test_streamed_features_and_pairs_give_the_batch_reconstruction(scene, tmp_pa
     steps = [live.add(f) for f in scene.frames]
     assert [s.position for s in steps] == list(range(8))
     assert sum(s.pairs_tried for s in steps) == 4 * 8 - 10  # gaps 1..4 among 8 frames
+    # registration checkpoints when the 4th and the 7th frame arrive, every frame registered
+    assert [s.checkpoint_registered for s in steps] == [None, None, None, 4, None, None, 7, None]
     cache = open_cache(tmp_path, scene.camera, CFG, PRM)
     cached = reconstruct_classical(scene.frames, scene.camera, CFG, params=PRM, cache=cache)
-    assert cache.stats.to_report() == {"feature_hits": 8, "feature_misses": 0, "pair_hits": 22, "pair_misses": 0}
+    assert cache.stats.to_report() == {"feature_hits": 8, "feature_misses": 0, "pair_hits": 22, "pair_misses": 0,
+                                      "checkpoint_hits": 2, "checkpoint_misses": 0}  # checkpoints of 4 and 7 frames
     _same(batch, cached)
 
 
@@ -136,3 +139,17 @@ def test_latency_goes_into_the_summary_and_report(tmp_path):
     assert json.loads((tmp_path / "report.json").read_text()) == {"selected_zone": 1, "latency": expected}
     SurveyDaemon._record_latency(summary := {}, tmp_path, None, 1.0, 2.0)  # nothing kept: nothing to record
     assert summary == {}
+
+
+def test_a_damaged_checkpoint_is_recomputed_to_the_same_result(scene, tmp_path):
+    live = LiveMatcher(scene.camera, tmp_path, CFG, PRM)
+    for f in scene.frames:
+        live.add(f)
+    ref = reconstruct_classical(scene.frames, scene.camera, CFG, params=PRM, cache=tmp_path)
+    entries = sorted(open_cache(tmp_path, scene.camera, CFG, PRM).dir.glob("checkpoints/*.npz"))
+    assert [e.name[:6] for e in entries] == ["000004", "000007"]
+    entries[0].write_bytes(b"not an npz")
+    cache = open_cache(tmp_path, scene.camera, CFG, PRM)
+    again = reconstruct_classical(scene.frames, scene.camera, CFG, params=PRM, cache=cache)
+    assert (cache.stats.checkpoint_misses, cache.stats.checkpoint_hits) == (1, 1)
+    _same(ref, again)

@@ -26,19 +26,27 @@ import cv2
 import numpy as np
 
 from perception.backends.classical.cache import ReconstructionCache, frame_digest
+from perception.backends.classical.checkpoints import PrefixInputs, checkpoint_key, checkpoint_sizes, register_prefix
 from perception.backends.classical.confidence import ConfidenceParams, combine_confidence, consistency
 from perception.backends.classical.dense import SweepParams, SweepResult, choose_neighbours, plane_sweep
-from perception.backends.classical.features import Features, extract_features, match_pair, select_pairs, to_gray
+from perception.backends.classical.features import (
+    Features,
+    extract_features,
+    match_pair,
+    pair_gaps,
+    select_pairs,
+    to_gray,
+)
 from perception.backends.classical.pair_geometry import PairGeometry, verify_pair
-from perception.backends.classical.registration import RegistrationParams, register_incremental
+from perception.backends.classical.registration import RegistrationParams, RegistrationStart, register_incremental
 from perception.backends.classical.tracks import build_tracks
 from perception.config import ReconstructionConfig
 from perception.errors import InputError, ReconstructionFailed
 from perception.threads import single_kernel_threads
 from perception.types import CameraModel, Frame, Reconstruction
 
-__all__ = ["ClassicalParams", "reconstruct_classical", "frame_features", "pair_geometry", "open_cache",
-           "working_camera"]
+__all__ = ["ClassicalParams", "reconstruct_classical", "frame_features", "pair_geometry", "prefix_checkpoint",
+           "open_cache", "working_camera"]
 
 log = logging.getLogger("perception.backends.classical")
 
@@ -128,6 +136,22 @@ def pair_geometry(i: int, j: int, a: FrameFeatures, b: FrameFeatures, K: np.ndar
     return g
 
 
+def prefix_checkpoint(m: int, inputs: PrefixInputs, K: np.ndarray, params: ClassicalParams,
+                      start: RegistrationStart | None, cache: ReconstructionCache | None = None,
+                      ) -> RegistrationStart | None:
+    """Registration checkpoint of the first ``m`` frames (:mod:`.checkpoints`), from ``cache`` when it holds it."""
+    gaps = sorted(pair_gaps(params.window, params.strides))
+    key = checkpoint_key(inputs.digests[:m], params.registration, gaps) if cache is not None else ""
+    if cache is not None:
+        found, cp = cache.get_checkpoint(m, key)
+        if found:
+            return cp
+    cp = register_prefix(m, inputs, K, params.registration, gaps, start)
+    if cache is not None:
+        cache.put_checkpoint(m, key, cp)
+    return cp
+
+
 def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: ReconstructionConfig | None = None,
                           progress: Progress | None = None, params: ClassicalParams | None = None,
                           cache: ReconstructionCache | Path | None = None) -> Reconstruction:
@@ -202,8 +226,12 @@ def _reconstruct(frames: Sequence[Frame], camera: CameraModel, config: Reconstru
     phase("matching")
     tracks = build_tracks([len(ft) for ft in feats], {(g.i, g.j): g.matches for g in verified},
                           [ft.xy for ft in feats])
+    inputs = PrefixInputs([ft.xy for ft in feats], [ff[1] for ff in loaded], verified)
+    start: RegistrationStart | None = None
+    for m in checkpoint_sizes(n):  # what the live worker did during the capture, or the same now
+        start = prefix_checkpoint(m, inputs, K, prm, start, cache)
     state, gauge = register_incremental(n, K, tracks, verified, prm.registration,
-                                        lambda fr: say(0.4 + 0.2 * fr, "registration"))
+                                        lambda fr: say(0.4 + 0.2 * fr, "registration"), start=start)
     n_reg = int(state.registered.sum())
     if n_reg < 3:
         bad = [indices[k] for k in range(n) if not state.registered[k]]

@@ -13,7 +13,8 @@ inconsistent entry is a miss, never an error.  Raw SIFT descriptors are stored a
 are whole numbers), so a hit gives the same arrays a computation gives, bit for bit.
 
 Disk: per frame its keypoints, raw descriptors and working grey image (~0.5 MB at 2000 features
-and 640x480), per verified pair its inlier matches (~20 kB).
+and 640x480), per verified pair its inlier matches (~20 kB), per registration checkpoint
+(:mod:`~.checkpoints`) its poses (~100 B per frame).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import numpy as np
 from perception import atomic
 from perception.backends.classical.features import Features, root_sift
 from perception.backends.classical.pair_geometry import PairGeometry
+from perception.backends.classical.registration import RegistrationStart
 
 __all__ = ["CACHE_VERSION", "CacheStats", "ReconstructionCache", "frame_digest"]
 
@@ -55,6 +57,8 @@ class CacheStats:
     feature_misses: int = 0
     pair_hits: int = 0
     pair_misses: int = 0
+    checkpoint_hits: int = 0
+    checkpoint_misses: int = 0
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def count(self, name: str) -> None:
@@ -63,7 +67,8 @@ class CacheStats:
 
     def to_report(self) -> dict[str, int]:
         return {"feature_hits": self.feature_hits, "feature_misses": self.feature_misses,
-                "pair_hits": self.pair_hits, "pair_misses": self.pair_misses}
+                "pair_hits": self.pair_hits, "pair_misses": self.pair_misses,
+                "checkpoint_hits": self.checkpoint_hits, "checkpoint_misses": self.checkpoint_misses}
 
 
 class ReconstructionCache:
@@ -147,3 +152,40 @@ class ReconstructionCache:
             return
         atomic.write_npz(path, False, ok=np.bool_(True), matches=g.matches.astype(np.int32), model=np.str_(g.model),
                          R=g.R, t=g.t, gric_E=g.gric_E, gric_H=g.gric_H, angle=g.median_angle_deg)
+
+    # ------------------------------------------------------------ registration checkpoints
+
+    def _checkpoint_path(self, m: int, key: str) -> Path:
+        return self.dir / "checkpoints" / f"{m:06d}-{key}.npz"
+
+    def get_checkpoint(self, m: int, key: str) -> tuple[bool, RegistrationStart | None]:
+        """``(found, checkpoint)`` of the first ``m`` frames (``key``: :func:`~.checkpoints.checkpoint_key`);
+        ``checkpoint`` None when it was computed and fewer than 3 frames registered."""
+        path = self._checkpoint_path(m, key)
+        if not path.exists():
+            self.stats.count("checkpoint_misses")
+            return False, None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if not bool(z["ok"]):
+                    self.stats.count("checkpoint_hits")
+                    return True, None
+                cp = RegistrationStart(m, z["R"], z["t"], z["registered"].astype(bool), float(z["focal_factor"]))
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            log.warning("checkpoint cache %s unreadable (%s): recomputing", path, exc)
+            self.stats.count("checkpoint_misses")
+            return False, None
+        if cp.R.shape != (m, 3, 3) or cp.t.shape != (m, 3) or cp.registered.shape != (m,):
+            log.warning("checkpoint cache %s inconsistent: recomputing", path)
+            self.stats.count("checkpoint_misses")
+            return False, None
+        self.stats.count("checkpoint_hits")
+        return True, cp
+
+    def put_checkpoint(self, m: int, key: str, cp: RegistrationStart | None) -> None:
+        path = self._checkpoint_path(m, key)
+        if cp is None:
+            atomic.write_npz(path, False, ok=np.bool_(False))
+            return
+        atomic.write_npz(path, False, ok=np.bool_(True), R=cp.R, t=cp.t, registered=cp.registered,
+                         focal_factor=np.float64(cp.focal_factor))

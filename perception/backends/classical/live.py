@@ -7,10 +7,13 @@ before the survey's length is — and stores both in the :class:`~.cache.Reconst
 :func:`~.backend.reconstruct_classical` reads.  It computes exactly what the batch run would
 (:func:`~.backend.frame_features`, :func:`~.backend.pair_geometry`), so the result is the same
 with or without it.  A survey of at most ``all_pairs_up_to`` frames matches every pair: the pairs
-beyond the gaps are left to the batch run.
+beyond the gaps are left to the batch run.  When the frame count reaches a checkpoint size (4, 7,
+12, 21, ...) it registers the frames so far (:func:`~.backend.prefix_checkpoint`), so that after the
+last frame registration only adds the frames since the last checkpoint.
 
 Memory: the features of the last ``max(gaps)`` frames (16 at the defaults, ~1.3 MB each at 2000
-features and 640x480), whatever the survey's length.
+features and 640x480), and every frame's keypoint pixels and verified matches (~16 kB and ~8 x
+20 kB per frame) for the checkpoints.
 """
 
 from __future__ import annotations
@@ -18,17 +21,24 @@ from __future__ import annotations
 from collections import OrderedDict
 from dataclasses import dataclass
 
+import numpy as np
+
 from perception.backends.classical.backend import (
     ClassicalParams,
     FrameFeatures,
     frame_features,
     open_cache,
     pair_geometry,
+    prefix_checkpoint,
     working_camera,
 )
 from perception.backends.classical.cache import ReconstructionCache
+from perception.backends.classical.checkpoints import PrefixInputs
 from perception.backends.classical.features import pair_gaps
+from perception.backends.classical.pair_geometry import PairGeometry
+from perception.backends.classical.registration import RegistrationStart, ba_counts
 from perception.config import ReconstructionConfig
+from perception.threads import single_kernel_threads
 from perception.types import CameraModel, Frame
 
 __all__ = ["LiveMatcher", "LiveStep"]
@@ -36,12 +46,14 @@ __all__ = ["LiveMatcher", "LiveStep"]
 
 @dataclass(frozen=True)
 class LiveStep:
-    """What one :meth:`LiveMatcher.add` did: the frame's position, its feature count, pairs verified of tried."""
+    """What one :meth:`LiveMatcher.add` did: the frame's position, its feature count, pairs verified
+    of tried, and the frames registered by the checkpoint it made (None: no checkpoint at this frame)."""
 
     position: int
     features: int
     pairs_tried: int
     pairs_verified: int
+    checkpoint_registered: int | None = None
 
 
 class LiveMatcher:
@@ -56,6 +68,10 @@ class LiveMatcher:
         self.K = working_camera(camera, self.config).K
         self.gaps = sorted(pair_gaps(self.params.window, self.params.strides))
         self._recent: OrderedDict[int, FrameFeatures] = OrderedDict()  # position -> features
+        self._xy: list[np.ndarray] = []
+        self._digests: list[str] = []
+        self._pairs: list[PairGeometry] = []
+        self._checkpoint: RegistrationStart | None = None
         self.frames = 0
 
     def add(self, frame: Frame) -> LiveStep:
@@ -71,8 +87,23 @@ class LiveMatcher:
                 if prev is None or len(prev[2]) < self.params.min_features:
                     continue
                 tried += 1
-                verified += pair_geometry(j - g, j, prev, ff, self.K, self.params, self.cache) is not None
+                pg = pair_geometry(j - g, j, prev, ff, self.K, self.params, self.cache)
+                if pg is not None:
+                    verified += 1
+                    self._pairs.append(pg)
         self._recent[j] = ff
+        self._xy.append(ff[2].xy)
+        self._digests.append(ff[1])
         while self._recent and next(iter(self._recent)) < j - self.gaps[-1]:
             self._recent.popitem(last=False)
-        return LiveStep(j, len(ff[2]), tried, verified)
+        return LiveStep(j, len(ff[2]), tried, verified, self._register_if_due())
+
+    def _register_if_due(self) -> int | None:
+        """Make the checkpoint of the frames so far when their count is a checkpoint size."""
+        m = self.frames
+        if m not in ba_counts(m):
+            return None
+        inputs = PrefixInputs(self._xy, self._digests, self._pairs)
+        with single_kernel_threads():  # as in the batch run, so that both compute the same numbers
+            self._checkpoint = prefix_checkpoint(m, inputs, self.K, self.params, self._checkpoint, self.cache)
+        return 0 if self._checkpoint is None else int(self._checkpoint.registered.sum())

@@ -21,7 +21,7 @@ from perception.backends.classical.bundle_adjust import bundle_adjust
 from perception.backends.classical.pair_geometry import PairGeometry
 from perception.backends.classical.tracks import Tracks
 
-__all__ = ["SfMState", "RegistrationParams", "register_incremental"]
+__all__ = ["SfMState", "RegistrationParams", "RegistrationStart", "register_incremental", "ba_counts"]
 
 log = logging.getLogger("perception.backends.classical")
 
@@ -204,16 +204,37 @@ def _initial_pairs(pairs: list[PairGeometry], params: RegistrationParams) -> lis
     return good + rest
 
 
-def register_incremental(n_images: int, K: np.ndarray, tr: Tracks, pairs: list[PairGeometry],
-                         params: RegistrationParams,
-                         progress: Callable[[float], None] | None = None) -> tuple[SfMState, int]:
-    """Register as many images as possible; returns the state and the gauge image."""
-    state = SfMState(n_images, K.astype(np.float64))
-    state.init_arrays(tr.n_tracks)
-    if tr.n_tracks == 0:
-        return state, -1
-    # A pair can verify without a usable baseline (a hovering camera that only yaws gives an E of
-    # noise): when the best one triangulates too few points, the next candidates are tried.
+#: Bundle adjustment runs when the registered count reaches 4, then 1.7x the previous count.
+FIRST_BA, BA_GROWTH = 4, 1.7
+
+
+def ba_counts(up_to: int) -> list[int]:
+    """Registered counts at which growth adjusts: 4, 7, 12, 21, 36, 62, ... (at most ``up_to``)."""
+    out, k = [], FIRST_BA
+    while k <= up_to:
+        out.append(k)
+        k = int(np.ceil(k * BA_GROWTH))
+    return out
+
+
+@dataclass(frozen=True)
+class RegistrationStart:
+    """Registered poses of the first ``n_frames`` frames (normalised: the first registered camera
+    is the identity) to continue from — a :mod:`~.checkpoints` checkpoint."""
+
+    n_frames: int
+    R: np.ndarray
+    t: np.ndarray
+    registered: np.ndarray
+    focal_factor: float
+
+
+def _initialise(state: SfMState, tr: Tracks, pairs: list[PairGeometry], params: RegistrationParams) -> int:
+    """Initial pair's first camera (the gauge) with both registered and points triangulated; -1 if none works.
+
+    A pair can verify without a usable baseline (a hovering camera that only yaws gives an E of
+    noise): when the best one triangulates too few points, the next candidates are tried.
+    """
     for init in _initial_pairs(pairs, params)[:8]:
         i, j = init.i, init.j
         state.init_arrays(tr.n_tracks)
@@ -223,12 +244,42 @@ def register_incremental(n_images: int, K: np.ndarray, tr: Tracks, pairs: list[P
         log.info("initial pair %d-%d (%s, %d inliers, %.1f deg): %d points", i, j, init.model, init.n_inliers,
                  init.median_angle_deg, n_pts)
         if n_pts >= params.min_pnp_inliers:
-            break
-    else:
+            run_ba(state, tr, params, gauge=i)
+            return i
+    state.init_arrays(tr.n_tracks)
+    return -1
+
+
+def _resume(state: SfMState, tr: Tracks, start: RegistrationStart, params: RegistrationParams) -> int:
+    """``start``'s poses with this run's tracks triangulated from them; the gauge camera, -1 if none."""
+    m = min(start.n_frames, state.n_images)
+    state.R[:m], state.t[:m], state.registered[:m] = start.R[:m], start.t[:m], start.registered[:m]
+    state.focal_factor = float(start.focal_factor)
+    if state.registered.sum() < 2:
+        return -1
+    triangulate(state, tr, params, only_new=False)
+    return int(np.flatnonzero(state.registered)[0])
+
+
+def register_incremental(n_images: int, K: np.ndarray, tr: Tracks, pairs: list[PairGeometry],
+                         params: RegistrationParams,
+                         progress: Callable[[float], None] | None = None,
+                         start: RegistrationStart | None = None) -> tuple[SfMState, int]:
+    """Register as many images as possible; returns the state and the gauge image.
+
+    With ``start`` the images it registered keep its poses and growth continues from there (the
+    live worker's checkpoints); bundle adjustment then runs as it would have in one run.
+    """
+    state = SfMState(n_images, K.astype(np.float64))
+    state.init_arrays(tr.n_tracks)
+    if tr.n_tracks == 0:
+        return state, -1
+    i = _resume(state, tr, start, params) if start is not None else _initialise(state, tr, pairs, params)
+    if i < 0:
         state.init_arrays(tr.n_tracks)
         return state, -1
-    run_ba(state, tr, params, gauge=i)
-    next_ba = 4
+    pending = [k for k in ba_counts(n_images) if k > state.registered.sum()]
+    since_ba = start is not None  # a resumed state was adjusted with other tracks
     failed: set[int] = set()
     while True:
         cand = np.flatnonzero(~state.registered)
@@ -246,14 +297,17 @@ def register_incremental(n_images: int, K: np.ndarray, tr: Tracks, pairs: list[P
             continue
         state.R[c], state.t[c] = R, t
         state.registered[c] = True
+        since_ba = True
         failed.clear()
         triangulate(state, tr, params)
-        if state.registered.sum() >= next_ba:
+        if pending and state.registered.sum() >= pending[0]:
             run_ba(state, tr, params, gauge=i)
-            next_ba = int(np.ceil(next_ba * 1.7))
+            since_ba = False
+            pending = [k for k in pending if k > state.registered.sum()]
         if progress is not None:
             progress(float(state.registered.sum()) / n_images)
-    run_ba(state, tr, params, gauge=i, final=True)
+    if since_ba or params.refine_focal:  # nothing registered since the last adjustment: it is final
+        run_ba(state, tr, params, gauge=i, final=True)
     gauge = int(np.flatnonzero(state.registered)[0])
     _normalise(state, gauge)
     return state, gauge
