@@ -102,6 +102,40 @@ def _combine(keys: np.ndarray, held: np.ndarray, rows: np.ndarray, votes: np.nda
     return uk, out, np.column_stack([up >> 32, (up & 0xFFFFFFFF) - 1, counts])
 
 
+def _merge_sorted(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Union of two sorted, distinct int64 arrays and where each element of ``a`` and ``b`` lies in it.
+
+    A stable sort of the two concatenated runs is numpy's timsort, which merges them in linear
+    time: the voxels held so far are never sorted again when new points arrive.
+    """
+    both = np.concatenate([a, b])
+    both.sort(kind="stable")
+    union = both[np.r_[True, both[1:] != both[:-1]]] if len(both) else both
+    return union, np.searchsorted(union, a), np.searchsorted(union, b)
+
+
+def _add_sorted(keys: np.ndarray, sums: np.ndarray, votes: np.ndarray, new_keys: np.ndarray, rows: np.ndarray,
+                labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (``new_keys``, ``rows``, ``labels``) summed into held voxels (sorted distinct ``keys``,
+    their ``sums``, ``votes`` (voxel, label, count) sorted by voxel then label): :func:`_combine`'s
+    result, sorting only the new points."""
+    nk, ninv = np.unique(new_keys, return_inverse=True)
+    uk, pos_old, pos_nk = _merge_sorted(keys, nk)
+    at = pos_nk[ninv.reshape(-1)]
+    out = np.zeros((len(uk), rows.shape[1]))
+    out[pos_old] = sums
+    for c in range(rows.shape[1]):
+        out[:, c] += np.bincount(at, rows[:, c], len(uk))
+    # (voxel, label) pairs as one key; held voxels keep their order in the union, so held pairs stay sorted
+    old_pair = (pos_old[votes[:, 0]] << 32) | (votes[:, 1] + 1)
+    new_pair, pinv = np.unique((at << 32) | (labels + 1), return_inverse=True)
+    up, at_old, at_new = _merge_sorted(old_pair, new_pair)
+    counts = np.zeros(len(up), np.int64)
+    counts[at_old] = votes[:, 2]
+    counts += np.bincount(at_new[pinv.reshape(-1)], minlength=len(up))
+    return uk, out, np.column_stack([up >> 32, (up & 0xFFFFFFFF) - 1, counts])
+
+
 class _VoxelAccumulator:
     """Per-voxel sums of xyz, confidence and class probabilities plus per-(voxel, label) votes.
 
@@ -147,10 +181,7 @@ class _VoxelAccumulator:
         self._pending, self._pending_points = [], 0
         edge = np.array([self.voxel_m, self.voxel_m, self.voxel_z_m])
         keys = _pack_voxels(np.floor(xyz / edge).astype(np.int64))
-        n_old = len(self.keys)
-        new_votes = np.column_stack([n_old + np.arange(len(label)), label, np.ones(len(label), np.int64)])
-        self.keys, self.sums, self.votes = _combine(np.concatenate([self.keys, keys]), self.sums, rows,
-                                                    np.concatenate([self.votes, new_votes]))
+        self.keys, self.sums, self.votes = _add_sorted(self.keys, self.sums, self.votes, keys, rows, label)
         while len(self.keys) > self.max_voxels:
             factor = np.array([1, 1, 2]) if self.voxel_z_m < self.MAX_Z_TO_XY * self.voxel_m else np.array([2, 2, 1])
             self.voxel_m *= float(factor[0])
