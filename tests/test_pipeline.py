@@ -46,6 +46,27 @@ def test_no_safe_area_raises_and_still_writes_the_report(tmp_path):
     assert all(not z["reachable"] for z in rep.get("zones", []))
 
 
+def test_deferred_outputs_wait_for_the_caller_but_a_refusal_writes_them_at_once(culvert, tmp_path):
+    from mission.pipeline import write_survey_outputs
+
+    result = run_survey(culvert, tmp_path / "out", oracle="all", outputs=False)
+    out = tmp_path / "out"
+    assert result.plan is not None and not (out / "report.html").exists() and not (out / "mission.plan").exists()
+    assert json.loads((out / "report.json").read_text())["outputs"] == {"deferred": "written after the upload"}
+    rep = json.loads((out / "report.json").read_text())
+    rep["latency"] = {"last_frame_to_verified_upload_s": 1.5}  # what the daemon adds after the upload
+    (out / "report.json").write_text(json.dumps(rep))
+    write_survey_outputs(result)
+    assert (out / "report.html").is_file() and (out / "mission.plan").is_file()
+    after = json.loads((out / "report.json").read_text())
+    assert "deferred" not in after.get("outputs", {}) and after["latency"] == rep["latency"]
+    bundle = synthesize(SynthParams(scene="culvert", seed=1, frames=10, width=160, height=120, safe_area=False),
+                        tmp_path / "bundle")
+    with pytest.raises(NoSafeZone):
+        run_survey(bundle, tmp_path / "refused", oracle="all", outputs=False)
+    assert (tmp_path / "refused" / "report.html").is_file()  # no upload follows a refusal
+
+
 def test_stop_after_and_bad_oracle(culvert, tmp_path):
     r = run_survey(culvert, tmp_path / "o", oracle="all", stop_after="traversability")
     assert r.stopped_after == "traversability" and r.plan is None
