@@ -247,8 +247,9 @@ class MissionConfig(_Section):
     winch_length_m: Pos = Field(4.5, description="cable length for MAV_CMD_DO_WINCH (m)")
     on_upload_failure: Literal["keep", "clear"] = Field("keep", description="previous mission after a failed upload")
     stage_budget_s: Pos = Field(300.0, description="time budget per processing stage (s)")
-    live_processing: bool = Field(True, description="extract and match features while capturing (live worker); "
-                                                    "false: all processing after the capture")
+    live_processing: bool = Field(True, description="extract and match features and register checkpoints "
+                                                    "while capturing (live worker); false: all processing "
+                                                    "after the capture")
     survey_dir: Path = Field(Path("surveys"), description="where captured bundles are written")
     signing_key_file: Path | None = Field(None, description="MAVLink 2 signing key; commands must be signed when set")
     mqtt: MqttConfig = Field(default_factory=MqttConfig)
