@@ -48,8 +48,9 @@ def test_streamed_features_and_pairs_give_the_batch_reconstruction(scene, tmp_pa
     assert [s.checkpoint_registered for s in steps] == [None, None, None, 4, None, None, 7, None]
     cache = open_cache(tmp_path, scene.camera, CFG, PRM)
     cached = reconstruct_classical(scene.frames, scene.camera, CFG, params=PRM, cache=cache)
+    # checkpoints of 4 and 7 frames; the one of 7 swept frames 0-2 (4 later frames each)
     assert cache.stats.to_report() == {"feature_hits": 8, "feature_misses": 0, "pair_hits": 22, "pair_misses": 0,
-                                      "checkpoint_hits": 2, "checkpoint_misses": 0}  # checkpoints of 4 and 7 frames
+                                      "checkpoint_hits": 2, "checkpoint_misses": 0, "depth_hits": 3, "depth_misses": 0}
     _same(batch, cached)
 
 
@@ -141,7 +142,7 @@ def test_latency_goes_into_the_summary_and_report(tmp_path):
     assert summary == {}
 
 
-def test_a_damaged_checkpoint_is_recomputed_to_the_same_result(scene, tmp_path):
+def test_a_damaged_checkpoint_or_depth_entry_is_recomputed_to_the_same_result(scene, tmp_path):
     live = LiveMatcher(scene.camera, tmp_path, CFG, PRM)
     for f in scene.frames:
         live.add(f)
@@ -149,7 +150,20 @@ def test_a_damaged_checkpoint_is_recomputed_to_the_same_result(scene, tmp_path):
     entries = sorted(open_cache(tmp_path, scene.camera, CFG, PRM).dir.glob("checkpoints/*.npz"))
     assert [e.name[:6] for e in entries] == ["000004", "000007"]
     entries[0].write_bytes(b"not an npz")
+    depths = sorted(open_cache(tmp_path, scene.camera, CFG, PRM).dir.glob("depth/*.npz"))
+    assert len(depths) == 3  # frames 0-2, swept at the checkpoint of 7 frames
+    depths[1].write_bytes(b"not an npz")
     cache = open_cache(tmp_path, scene.camera, CFG, PRM)
     again = reconstruct_classical(scene.frames, scene.camera, CFG, params=PRM, cache=cache)
     assert (cache.stats.checkpoint_misses, cache.stats.checkpoint_hits) == (1, 1)
+    assert (cache.stats.depth_misses, cache.stats.depth_hits) == (1, 2)
     _same(ref, again)
+
+
+def test_checkpoints_sweep_every_frame_once_with_later_neighbours():
+    from perception.backends.classical.checkpoints import LOOKAHEAD, checkpoint_sizes, depth_due
+
+    assert checkpoint_sizes(40) == [4, 7, 12, 21, 36] and checkpoint_sizes(4) == [] and checkpoint_sizes(5) == [4]
+    swept = [r for m in checkpoint_sizes(40) for r in depth_due(m)]
+    assert swept == list(range(36 - LOOKAHEAD))  # each once, in order; the rest after the last frame
+    assert all(r + LOOKAHEAD < m for m in checkpoint_sizes(40) for r in depth_due(m))

@@ -22,13 +22,19 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from perception.backends.classical.cache import ReconstructionCache, frame_digest
-from perception.backends.classical.checkpoints import PrefixInputs, checkpoint_key, checkpoint_sizes, register_prefix
+from perception.backends.classical.checkpoints import (
+    PrefixInputs,
+    checkpoint_key,
+    checkpoint_sizes,
+    checkpoint_sweeper,
+    depth_due,
+    register_prefix,
+)
 from perception.backends.classical.confidence import ConfidenceParams, combine_confidence, consistency
-from perception.backends.classical.dense import SweepParams, SweepResult, choose_neighbours, plane_sweep
+from perception.backends.classical.dense import SweepParams
 from perception.backends.classical.features import (
     Features,
     extract_features,
@@ -37,8 +43,14 @@ from perception.backends.classical.features import (
     select_pairs,
     to_gray,
 )
+from perception.backends.classical.frame_depth import DepthSweeper, FrameDepth, dense_camera, dense_gray
 from perception.backends.classical.pair_geometry import PairGeometry, verify_pair
-from perception.backends.classical.registration import RegistrationParams, RegistrationStart, register_incremental
+from perception.backends.classical.registration import (
+    RegistrationParams,
+    RegistrationStart,
+    SfMState,
+    register_incremental,
+)
 from perception.backends.classical.tracks import build_tracks
 from perception.config import ReconstructionConfig
 from perception.errors import InputError, ReconstructionFailed
@@ -46,7 +58,7 @@ from perception.threads import single_kernel_threads
 from perception.types import CameraModel, Frame, Reconstruction
 
 __all__ = ["ClassicalParams", "reconstruct_classical", "frame_features", "pair_geometry", "prefix_checkpoint",
-           "open_cache", "working_camera"]
+           "prefix_depths", "open_cache", "working_camera"]
 
 log = logging.getLogger("perception.backends.classical")
 
@@ -152,6 +164,94 @@ def prefix_checkpoint(m: int, inputs: PrefixInputs, K: np.ndarray, params: Class
     return cp
 
 
+def prefix_depths(cp: RegistrationStart, inputs: PrefixInputs, grays: Sequence[np.ndarray], K: np.ndarray,
+                  size: tuple[int, int], params: ClassicalParams, cache: ReconstructionCache | None = None,
+                  threads: int | None = None) -> dict[int, FrameDepth | None]:
+    """Depth of the frames checkpoint ``cp`` sweeps (:func:`~.checkpoints.depth_due`), with its
+    poses and in its scale; from ``cache`` when it holds them.  ``K`` and ``size`` (width, height)
+    are the working camera's, ``grays`` the dense-size grey images of at least the checkpoint's frames."""
+    m = cp.n_frames
+    due = [r for r in depth_due(m) if cp.registered[r]]
+    gaps = sorted(pair_gaps(params.window, params.strides))
+    key = checkpoint_key(inputs.digests[:m], params.registration, gaps) if cache is not None else ""
+    shape = grays[0].shape[:2] if len(grays) else (0, 0)
+    out: dict[int, FrameDepth | None] = {}
+    for r in due:
+        if cache is not None:
+            found, fd = cache.get_depth(m, key, r, shape)
+            if found:
+                out[r] = fd
+    missing = [r for r in due if r not in out]
+    if not missing:
+        return out
+    Kf = K.astype(np.float64).copy()
+    Kf[0, 0] *= cp.focal_factor
+    Kf[1, 1] *= cp.focal_factor
+    Kd, _ = dense_camera(Kf, size, params.dense_scale)
+    sweeper = checkpoint_sweeper(cp, inputs, K, params.registration, gaps, Kd, grays, params.sweep,
+                                 params.depth_margin, params.median_filter)
+    with ThreadPoolExecutor(max_workers=threads or params.threads) as pool:
+        for r, fd in zip(missing, pool.map(sweeper, missing), strict=True):
+            out[r] = fd
+            if cache is not None:
+                cache.put_depth(m, key, r, fd)
+    return out
+
+
+#: A depth map swept at a checkpoint is kept when no neighbour's view of it moved more than this
+#: (dense pixels) between the checkpoint's poses and the final ones; else it is swept again.
+MAX_SWEEP_DRIFT_PX = 0.5
+
+
+def _sweep_drift_px(fd: FrameDepth, r: int, cp: RegistrationStart, s: float, state: SfMState, Kd: np.ndarray) -> float:
+    """How far (dense pixels) the frame's corners and centre at its median depth land in each
+    neighbour under the checkpoint's relative poses (scaled by ``s``) against the final ones."""
+    z = fd.depth[fd.depth > 0]
+    if len(z) == 0:
+        return float("inf")
+    h, w = fd.depth.shape
+    uv1 = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1], [(w - 1) / 2, (h - 1) / 2, 1]], float)
+    X = (uv1 @ np.linalg.inv(Kd).T) * float(np.median(z)) * s
+
+    def project(R: np.ndarray, t: np.ndarray, c: int, scale: float) -> np.ndarray:
+        R_cr = R[c] @ R[r].T
+        x = X @ R_cr.T + scale * (t[c] - R_cr @ t[r])
+        x = x @ Kd.T
+        return x[:, :2] / np.maximum(x[:, 2:], 1e-9)
+
+    return max(float(np.abs(project(cp.R, cp.t, c, s) - project(state.R, state.t, c, 1.0)).max())
+               for c in fd.neighbours)
+
+
+def _reuse_swept(swept: dict[int, tuple[FrameDepth, RegistrationStart]], state: SfMState,
+                 Kd: np.ndarray) -> dict[int, FrameDepth]:
+    """The depth maps swept at checkpoints that still hold, in the final state's scale.
+
+    A sweep is scale-covariant: its depth scales with the baselines to its neighbours, so each map
+    is rescaled by the ratio of its final baselines to the checkpoint's (the final adjustment
+    changes the scale a little, and not uniformly along the track).  It is kept while its
+    neighbours' views of it moved at most :data:`MAX_SWEEP_DRIFT_PX` (else it is swept again).
+    """
+    out: dict[int, FrameDepth] = {}
+    for r, (fd, cp) in swept.items():
+        nb = list(fd.neighbours)
+        if not state.registered[r] or not all(state.registered[c] for c in nb) or \
+                abs(cp.focal_factor - state.focal_factor) > 1e-9:
+            continue
+        c_cp = -np.einsum("nji,nj->ni", cp.R[[r, *nb]], cp.t[[r, *nb]])
+        c_f = -np.einsum("nji,nj->ni", state.R[[r, *nb]], state.t[[r, *nb]])
+        b_cp = float(np.linalg.norm(c_cp[1:] - c_cp[0], axis=1).sum())
+        if b_cp <= 0:
+            continue
+        s = float(np.linalg.norm(c_f[1:] - c_f[0], axis=1).sum()) / b_cp
+        drift = _sweep_drift_px(fd, r, cp, s, state, Kd)
+        log.debug("frame %d: swept at the checkpoint of %d frames, scale %.5f, drift %.2f px", r, cp.n_frames, s,
+                  drift)
+        if drift <= MAX_SWEEP_DRIFT_PX:
+            out[r] = fd.scaled(s)
+    return out
+
+
 def reconstruct_classical(frames: Sequence[Frame], camera: CameraModel, config: ReconstructionConfig | None = None,
                           progress: Progress | None = None, params: ClassicalParams | None = None,
                           cache: ReconstructionCache | Path | None = None) -> Reconstruction:
@@ -227,9 +327,16 @@ def _reconstruct(frames: Sequence[Frame], camera: CameraModel, config: Reconstru
     tracks = build_tracks([len(ft) for ft in feats], {(g.i, g.j): g.matches for g in verified},
                           [ft.xy for ft in feats])
     inputs = PrefixInputs([ft.xy for ft in feats], [ff[1] for ff in loaded], verified)
+    _, dsize = dense_camera(K, (ww, wh), prm.dense_scale)
+    gray_d = [dense_gray(ft.gray, dsize) for ft in feats]
     start: RegistrationStart | None = None
+    swept: dict[int, tuple[FrameDepth, RegistrationStart]] = {}  # frame -> depth at a checkpoint, its poses
     for m in checkpoint_sizes(n):  # what the live worker did during the capture, or the same now
         start = prefix_checkpoint(m, inputs, K, prm, start, cache)
+        if start is not None:
+            for r, fd in prefix_depths(start, inputs, gray_d, K, (ww, wh), prm, cache).items():
+                if fd is not None:
+                    swept[r] = (fd, start)
     state, gauge = register_incremental(n, K, tracks, verified, prm.registration,
                                         lambda fr: say(0.4 + 0.2 * fr, "registration"), start=start)
     n_reg = int(state.registered.sum())
@@ -248,61 +355,30 @@ def _reconstruct(frames: Sequence[Frame], camera: CameraModel, config: Reconstru
     s = 1.0 / float(np.median(z_g[z_g > 0])) if np.any(z_g > 0) else 1.0
     state.t *= s
     state.points *= s
-    Kf = state.Kf
-
-    # Per-frame sparse depth ranges and co-visibility.
-    ok_obs = state.point_ok[tracks.track] & state.registered[tracks.image]
-    oi = np.flatnonzero(ok_obs)
-    img, tid = tracks.image[oi], tracks.track[oi]
-    zc = np.einsum("nij,nj->ni", state.R[img], state.points[tid])[:, 2] + state.t[img, 2]
-    inc = np.zeros((n, tracks.n_tracks), bool)
-    inc[img, tid] = True
-    covis = inc.astype(np.int32) @ inc.T.astype(np.int32)
-    centres = -np.einsum("nji,nj->ni", state.R, state.t)
-    view_dirs = state.R[:, 2, :]  # camera z axis in world
-
-    dw = max(16, int(round(ww * prm.dense_scale)))
-    dh = max(16, int(round(wh * dw / ww)))
-    sx, sy = dw / ww, dh / wh
-    Kd = np.array([[Kf[0, 0] * sx, 0.0, (Kf[0, 2] + 0.5) * sx - 0.5],
-                   [0.0, Kf[1, 1] * sy, (Kf[1, 2] + 0.5) * sy - 0.5], [0.0, 0.0, 1.0]])
-    gray_d = [cv2.resize(ft.gray, (dw, dh), interpolation=cv2.INTER_AREA) if (dw, dh) != (ww, wh) else ft.gray
-              for ft in feats]
+    Kd, _ = dense_camera(state.Kf, (ww, wh), prm.dense_scale)
+    dw, dh = dsize
     depth_w = np.zeros((n, dh, dw), np.float32)
-    stats = {}
+    stats: dict[int, FrameDepth] = _reuse_swept(swept, state, Kd)
     reg_idx = np.flatnonzero(state.registered)
-
-    def sweep(r: int) -> tuple[np.ndarray, SweepResult, list[int]] | None:
-        zr = zc[(img == r) & (zc > 0)]
-        if len(zr) < 10:
-            return None
-        d_lo, d_hi = np.percentile(zr, [1, 99])
-        d_lo, d_hi = d_lo * (1 - prm.depth_margin), d_hi * (1 + prm.depth_margin)
-        nb = choose_neighbours(int(r), centres, view_dirs, state.registered, covis, float(np.median(zr)),
-                               prm.sweep.n_neighbours)
-        if not nb:
-            return None
-        R_nr = [state.R[c] @ state.R[r].T for c in nb]
-        t_nr = [state.t[c] - R_nr[q] @ state.t[r] for q, c in enumerate(nb)]
-        log.debug("frame %d: neighbours %s, depth %.3f..%.3f", r, nb, d_lo, d_hi)
-        res = plane_sweep(gray_d[r], [gray_d[c] for c in nb], Kd, R_nr, t_nr, d_lo, d_hi, prm.sweep)
-        d = cv2.medianBlur(res.depth, prm.median_filter) if prm.median_filter > 1 else res.depth
-        return np.where(res.textured, d, 0.0), res, nb
-
+    todo = [int(r) for r in reg_idx if int(r) not in stats]
+    sweeper = DepthSweeper(state.R, state.t, state.registered, state.points, state.point_ok, tracks, Kd, gray_d,
+                           prm.sweep, prm.depth_margin, prm.median_filter)
+    log.info("depth: %d frames swept at registration checkpoints, %d now", len(stats), len(todo))
     # One frame's sweep per thread (OpenCV's remap and box filters release the GIL).
     with ThreadPoolExecutor(max_workers=prm.threads) as pool:
-        for k, (r, out) in enumerate(zip(reg_idx, pool.map(sweep, reg_idx), strict=True)):
+        for k, (r, out) in enumerate(zip(todo, pool.map(sweeper, todo), strict=True)):
             if out is not None:
-                depth_w[r], res, nb = out
-                stats[r] = (res, nb)
-            say(0.6 + 0.3 * (k + 1) / len(reg_idx), f"depth {k + 1}/{len(reg_idx)}")
+                stats[r] = out
+            say(0.6 + 0.3 * (k + 1) / max(len(todo), 1), f"depth {k + 1}/{len(todo)}")
+    for r, fd in stats.items():
+        depth_w[r] = fd.depth
 
     conf_w = np.zeros_like(depth_w)
     phase("depth")
-    for r, (res, nb) in stats.items():
-        others = [(depth_w[c], state.R[c], state.t[c]) for c in nb]
+    for r, fd in stats.items():
+        others = [(depth_w[c], state.R[c], state.t[c]) for c in fd.neighbours]
         agree, checked = consistency(depth_w[r], Kd, state.R[r], state.t[r], others, prm.confidence.rel_tol)
-        conf_w[r] = combine_confidence(res.score, res.margin, res.textured & (depth_w[r] > 0), agree, checked,
+        conf_w[r] = combine_confidence(fd.score, fd.margin, fd.textured & (depth_w[r] > 0), agree, checked,
                                        prm.confidence)
 
     # Depth stays at the resolution it was computed at (K below is in its pixels): memory is
@@ -311,7 +387,7 @@ def _reconstruct(frames: Sequence[Frame], camera: CameraModel, config: Reconstru
 
     T_wc = np.tile(np.eye(4), (n, 1, 1))
     T_wc[:, :3, :3] = np.transpose(state.R, (0, 2, 1))
-    T_wc[:, :3, 3] = centres
+    T_wc[:, :3, 3] = -np.einsum("nji,nj->ni", state.R, state.t)  # camera centres
     T_wc[~state.registered] = np.eye(4)
     say(1.0, f"registered {n_reg}/{n}")
     phase("confidence")

@@ -14,7 +14,8 @@ are whole numbers), so a hit gives the same arrays a computation gives, bit for 
 
 Disk: per frame its keypoints, raw descriptors and working grey image (~0.5 MB at 2000 features
 and 640x480), per verified pair its inlier matches (~20 kB), per registration checkpoint
-(:mod:`~.checkpoints`) its poses (~100 B per frame).
+(:mod:`~.checkpoints`) its poses (~100 B per frame) and the depth maps it swept (~0.5 MB per frame
+at 320x240 dense maps).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import numpy as np
 
 from perception import atomic
 from perception.backends.classical.features import Features, root_sift
+from perception.backends.classical.frame_depth import FrameDepth
 from perception.backends.classical.pair_geometry import PairGeometry
 from perception.backends.classical.registration import RegistrationStart
 
@@ -59,6 +61,8 @@ class CacheStats:
     pair_misses: int = 0
     checkpoint_hits: int = 0
     checkpoint_misses: int = 0
+    depth_hits: int = 0
+    depth_misses: int = 0
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def count(self, name: str) -> None:
@@ -68,7 +72,8 @@ class CacheStats:
     def to_report(self) -> dict[str, int]:
         return {"feature_hits": self.feature_hits, "feature_misses": self.feature_misses,
                 "pair_hits": self.pair_hits, "pair_misses": self.pair_misses,
-                "checkpoint_hits": self.checkpoint_hits, "checkpoint_misses": self.checkpoint_misses}
+                "checkpoint_hits": self.checkpoint_hits, "checkpoint_misses": self.checkpoint_misses,
+                "depth_hits": self.depth_hits, "depth_misses": self.depth_misses}
 
 
 class ReconstructionCache:
@@ -189,3 +194,42 @@ class ReconstructionCache:
             return
         atomic.write_npz(path, False, ok=np.bool_(True), R=cp.R, t=cp.t, registered=cp.registered,
                          focal_factor=np.float64(cp.focal_factor))
+
+    # ------------------------------------------------------------ depth swept at a checkpoint
+
+    def _depth_path(self, m: int, key: str, r: int) -> Path:
+        return self.dir / "depth" / f"{m:06d}-{key}-{r:06d}.npz"
+
+    def get_depth(self, m: int, key: str, r: int, shape: tuple[int, int]) -> tuple[bool, FrameDepth | None]:
+        """``(found, depth)`` of frame position ``r`` swept at the checkpoint of ``m`` frames (``key``
+        as for :meth:`get_checkpoint`); ``depth`` None when the sweep had too little to work with."""
+        path = self._depth_path(m, key, r)
+        if not path.exists():
+            self.stats.count("depth_misses")
+            return False, None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if not bool(z["ok"]):
+                    self.stats.count("depth_hits")
+                    return True, None
+                fd = FrameDepth(z["depth"], z["score"], z["margin"], z["textured"],
+                                tuple(int(c) for c in z["neighbours"]))
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            log.warning("depth cache %s unreadable (%s): recomputing", path, exc)
+            self.stats.count("depth_misses")
+            return False, None
+        if any(a.shape != shape for a in (fd.depth, fd.score, fd.margin, fd.textured)) or \
+                any(not 0 <= c < m for c in fd.neighbours):
+            log.warning("depth cache %s inconsistent: recomputing", path)
+            self.stats.count("depth_misses")
+            return False, None
+        self.stats.count("depth_hits")
+        return True, fd
+
+    def put_depth(self, m: int, key: str, r: int, fd: FrameDepth | None) -> None:
+        path = self._depth_path(m, key, r)
+        if fd is None:
+            atomic.write_npz(path, False, ok=np.bool_(False))
+            return
+        atomic.write_npz(path, False, ok=np.bool_(True), depth=fd.depth, score=fd.score, margin=fd.margin,
+                         textured=fd.textured, neighbours=np.asarray(fd.neighbours, np.int64))

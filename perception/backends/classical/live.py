@@ -9,11 +9,12 @@ before the survey's length is — and stores both in the :class:`~.cache.Reconst
 with or without it.  A survey of at most ``all_pairs_up_to`` frames matches every pair: the pairs
 beyond the gaps are left to the batch run.  When the frame count reaches a checkpoint size (4, 7,
 12, 21, ...) it registers the frames so far (:func:`~.backend.prefix_checkpoint`), so that after the
-last frame registration only adds the frames since the last checkpoint.
+last frame registration only adds the frames since the last checkpoint; each checkpoint also
+sweeps the depth of the frames it can (:func:`~.checkpoints.depth_due`).
 
 Memory: the features of the last ``max(gaps)`` frames (16 at the defaults, ~1.3 MB each at 2000
-features and 640x480), and every frame's keypoint pixels and verified matches (~16 kB and ~8 x
-20 kB per frame) for the checkpoints.
+features and 640x480), and every frame's keypoint pixels, verified matches and dense-size grey
+image (~16 kB, ~8 x 20 kB and ~77 kB per frame at 640x480) for the checkpoints.
 """
 
 from __future__ import annotations
@@ -30,11 +31,13 @@ from perception.backends.classical.backend import (
     open_cache,
     pair_geometry,
     prefix_checkpoint,
+    prefix_depths,
     working_camera,
 )
 from perception.backends.classical.cache import ReconstructionCache
 from perception.backends.classical.checkpoints import PrefixInputs
 from perception.backends.classical.features import pair_gaps
+from perception.backends.classical.frame_depth import dense_camera, dense_gray
 from perception.backends.classical.pair_geometry import PairGeometry
 from perception.backends.classical.registration import RegistrationStart, ba_counts
 from perception.config import ReconstructionConfig
@@ -68,6 +71,10 @@ class LiveMatcher:
         self.K = working_camera(camera, self.config).K
         self.gaps = sorted(pair_gaps(self.params.window, self.params.strides))
         self._recent: OrderedDict[int, FrameFeatures] = OrderedDict()  # position -> features
+        cam_w = working_camera(camera, self.config)
+        self._size = (cam_w.width, cam_w.height)
+        self._dense_size = dense_camera(self.K, self._size, self.params.dense_scale)[1]
+        self._grays: list[np.ndarray] = []  # every frame's dense-size grey image, for the checkpoints' sweeps
         self._xy: list[np.ndarray] = []
         self._digests: list[str] = []
         self._pairs: list[PairGeometry] = []
@@ -93,6 +100,7 @@ class LiveMatcher:
                     self._pairs.append(pg)
         self._recent[j] = ff
         self._xy.append(ff[2].xy)
+        self._grays.append(dense_gray(ff[2].gray, self._dense_size))
         self._digests.append(ff[1])
         while self._recent and next(iter(self._recent)) < j - self.gaps[-1]:
             self._recent.popitem(last=False)
@@ -105,5 +113,7 @@ class LiveMatcher:
             return None
         inputs = PrefixInputs(self._xy, self._digests, self._pairs)
         with single_kernel_threads():  # as in the batch run, so that both compute the same numbers
-            self._checkpoint = prefix_checkpoint(m, inputs, self.K, self.params, self._checkpoint, self.cache)
-        return 0 if self._checkpoint is None else int(self._checkpoint.registered.sum())
+            self._checkpoint = cp = prefix_checkpoint(m, inputs, self.K, self.params, self._checkpoint, self.cache)
+            if cp is not None:  # one thread: the capture and the link keep the other core
+                prefix_depths(cp, inputs, self._grays, self.K, self._size, self.params, self.cache, threads=1)
+        return 0 if cp is None else int(cp.registered.sum())
