@@ -25,8 +25,10 @@ import json
 import logging
 import threading
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -40,6 +42,8 @@ from perception.backends.classical.registration import RegistrationStart
 __all__ = ["CACHE_VERSION", "CacheStats", "ReconstructionCache", "frame_digest"]
 
 log = logging.getLogger("perception.backends.classical")
+
+T = TypeVar("T")
 
 CACHE_VERSION = 1
 
@@ -77,13 +81,38 @@ class CacheStats:
 
 
 class ReconstructionCache:
-    """Features and pair geometry of one survey under ``root/<settings digest>/``."""
+    """Features, pair geometry, registration checkpoints and their depth maps of one survey under
+    ``root/<settings digest>/``."""
 
     def __init__(self, root: Path, settings: dict[str, object]) -> None:
         key = hashlib.sha1(json.dumps({"version": CACHE_VERSION, "opencv": cv2.__version__, **settings},
                                       sort_keys=True, default=str).encode()).hexdigest()[:12]
         self.dir = Path(root) / key
         self.stats = CacheStats()
+
+    def _get(self, path: Path, kind: str, parse: Callable[[Any], T], consistent: Callable[[T], bool],
+             ) -> tuple[bool, T | None]:
+        """``(found, entry)`` of one entry file: one written with ``ok=False`` (computed, nothing to
+        keep) is ``(True, None)``; a missing, unreadable or inconsistent one is a miss, never an error."""
+        if not path.exists():
+            self.stats.count(f"{kind}_misses")
+            return False, None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if "ok" in z.files and not bool(z["ok"]):
+                    self.stats.count(f"{kind}_hits")
+                    return True, None
+                value = parse(z)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            log.warning("%s cache %s unreadable (%s): recomputing", kind, path, exc)
+            self.stats.count(f"{kind}_misses")
+            return False, None
+        if not consistent(value):
+            log.warning("%s cache %s inconsistent: recomputing", kind, path)
+            self.stats.count(f"{kind}_misses")
+            return False, None
+        self.stats.count(f"{kind}_hits")
+        return True, value
 
     # ------------------------------------------------------------ features
 
@@ -92,23 +121,11 @@ class ReconstructionCache:
 
     def get_features(self, index: int, digest: str, gray_shape: tuple[int, int]) -> Features | None:
         """The cached features of frame ``index`` with pixels ``digest``, or None."""
-        path = self._feature_path(index, digest)
-        if not path.exists():
-            self.stats.count("feature_misses")
-            return None
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                xy, sift, gray = z["xy"], z["sift"], z["gray"]
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
-            log.warning("feature cache %s unreadable (%s): recomputing", path, exc)
-            self.stats.count("feature_misses")
-            return None
-        if xy.ndim != 2 or xy.shape[1] != 2 or sift.shape != (len(xy), 128) or gray.shape != gray_shape:
-            log.warning("feature cache %s inconsistent: recomputing", path)
-            self.stats.count("feature_misses")
-            return None
-        self.stats.count("feature_hits")
-        return Features(xy, root_sift(sift), gray, sift)
+        _, ft = self._get(self._feature_path(index, digest), "feature",
+                          lambda z: Features(z["xy"], root_sift(z["sift"]), z["gray"], z["sift"]),
+                          lambda f: f.xy.ndim == 2 and f.xy.shape[1] == 2 and f.sift.shape == (len(f.xy), 128)
+                          and f.gray.shape == gray_shape)
+        return ft
 
     def put_features(self, index: int, digest: str, ft: Features) -> None:
         raw = ft.sift
@@ -126,29 +143,15 @@ class ReconstructionCache:
         """``(found, geometry)`` of frames ``a`` and ``b`` (bundle index, digest); ``geometry`` None
         when the pair was computed and did not verify.  ``pos`` are the positions the caller numbers
         the frames by (PairGeometry.i/j), ``n_features`` their feature counts (a bound check)."""
-        path = self._pair_path(a, b)
-        if not path.exists():
-            self.stats.count("pair_misses")
-            return False, None
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if not bool(z["ok"]):
-                    self.stats.count("pair_hits")
-                    return True, None
-                m = z["matches"].astype(np.int64)
-                g = PairGeometry(pos[0], pos[1], m, str(z["model"]), z["R"], z["t"], float(z["gric_E"]),
-                                 float(z["gric_H"]), float(z["angle"]))
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
-            log.warning("pair cache %s unreadable (%s): recomputing", path, exc)
-            self.stats.count("pair_misses")
-            return False, None
-        if m.ndim != 2 or m.shape[1] != 2 or (len(m) and (m.min() < 0 or m[:, 0].max() >= n_features[0]
-                                                           or m[:, 1].max() >= n_features[1])):
-            log.warning("pair cache %s inconsistent: recomputing", path)
-            self.stats.count("pair_misses")
-            return False, None
-        self.stats.count("pair_hits")
-        return True, g
+
+        def consistent(g: PairGeometry) -> bool:
+            m = g.matches
+            return m.ndim == 2 and m.shape[1] == 2 and (not len(m) or (m.min() >= 0 and m[:, 0].max() < n_features[0]
+                                                                       and m[:, 1].max() < n_features[1]))
+
+        return self._get(self._pair_path(a, b), "pair", lambda z: PairGeometry(
+            pos[0], pos[1], z["matches"].astype(np.int64), str(z["model"]), z["R"], z["t"], float(z["gric_E"]),
+            float(z["gric_H"]), float(z["angle"])), consistent)
 
     def put_pair(self, a: tuple[int, str], b: tuple[int, str], g: PairGeometry | None) -> None:
         path = self._pair_path(a, b)
@@ -166,26 +169,9 @@ class ReconstructionCache:
     def get_checkpoint(self, m: int, key: str) -> tuple[bool, RegistrationStart | None]:
         """``(found, checkpoint)`` of the first ``m`` frames (``key``: :func:`~.checkpoints.checkpoint_key`);
         ``checkpoint`` None when it was computed and fewer than 3 frames registered."""
-        path = self._checkpoint_path(m, key)
-        if not path.exists():
-            self.stats.count("checkpoint_misses")
-            return False, None
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if not bool(z["ok"]):
-                    self.stats.count("checkpoint_hits")
-                    return True, None
-                cp = RegistrationStart(m, z["R"], z["t"], z["registered"].astype(bool), float(z["focal_factor"]))
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
-            log.warning("checkpoint cache %s unreadable (%s): recomputing", path, exc)
-            self.stats.count("checkpoint_misses")
-            return False, None
-        if cp.R.shape != (m, 3, 3) or cp.t.shape != (m, 3) or cp.registered.shape != (m,):
-            log.warning("checkpoint cache %s inconsistent: recomputing", path)
-            self.stats.count("checkpoint_misses")
-            return False, None
-        self.stats.count("checkpoint_hits")
-        return True, cp
+        return self._get(self._checkpoint_path(m, key), "checkpoint", lambda z: RegistrationStart(
+            m, z["R"], z["t"], z["registered"].astype(bool), float(z["focal_factor"])),
+            lambda cp: cp.R.shape == (m, 3, 3) and cp.t.shape == (m, 3) and cp.registered.shape == (m,))
 
     def put_checkpoint(self, m: int, key: str, cp: RegistrationStart | None) -> None:
         path = self._checkpoint_path(m, key)
@@ -203,28 +189,10 @@ class ReconstructionCache:
     def get_depth(self, m: int, key: str, r: int, shape: tuple[int, int]) -> tuple[bool, FrameDepth | None]:
         """``(found, depth)`` of frame position ``r`` swept at the checkpoint of ``m`` frames (``key``
         as for :meth:`get_checkpoint`); ``depth`` None when the sweep had too little to work with."""
-        path = self._depth_path(m, key, r)
-        if not path.exists():
-            self.stats.count("depth_misses")
-            return False, None
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if not bool(z["ok"]):
-                    self.stats.count("depth_hits")
-                    return True, None
-                fd = FrameDepth(z["depth"], z["score"], z["margin"], z["textured"],
-                                tuple(int(c) for c in z["neighbours"]))
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
-            log.warning("depth cache %s unreadable (%s): recomputing", path, exc)
-            self.stats.count("depth_misses")
-            return False, None
-        if any(a.shape != shape for a in (fd.depth, fd.score, fd.margin, fd.textured)) or \
-                any(not 0 <= c < m for c in fd.neighbours):
-            log.warning("depth cache %s inconsistent: recomputing", path)
-            self.stats.count("depth_misses")
-            return False, None
-        self.stats.count("depth_hits")
-        return True, fd
+        return self._get(self._depth_path(m, key, r), "depth", lambda z: FrameDepth(
+            z["depth"], z["score"], z["margin"], z["textured"], tuple(int(c) for c in z["neighbours"])),
+            lambda fd: all(a.shape == shape for a in (fd.depth, fd.score, fd.margin, fd.textured))
+            and all(0 <= c < m for c in fd.neighbours))
 
     def put_depth(self, m: int, key: str, r: int, fd: FrameDepth | None) -> None:
         path = self._depth_path(m, key, r)
