@@ -1,15 +1,16 @@
-"""Process while capturing: the daemon's live worker (:func:`live_survey`, in the worker process)
-and the daemon's side of it (:func:`collect`).
+"""Process while capturing: the daemon's live worker (:func:`live_survey`, in the worker process) and
+the daemon's side of it (:func:`collect`).
 
 :func:`live_survey` is started with the capture.  Until ``go`` is set (the capture has ended) it
 watches the bundle being written (``frames.csv`` lists a frame only once its image and the
 odometry covering it are on disk, see :class:`mission.capture.SurveyRecorder`) and hands each new
-frame to :class:`perception.backends.classical.live.LiveMatcher`, which stores features and
-verified pairs in ``OUT/cache/`` — the cache :func:`mission.pipeline.run_survey` reads.  Then it
-runs :func:`~mission.pipeline.run_survey` itself, in the same warm process: the daemon starts it
-ahead of the survey as :func:`live_standby`, which imports OpenCV, torch and CasADi and then waits
-for its survey.  ``dropzone survey`` runs the same ``run_survey`` with an empty cache: the
-result is the same, only later.
+frame to :class:`perception.backends.classical.live.LiveMatcher`, which stores features,
+verified pairs, registration checkpoints and their depth maps in ``OUT/cache/`` — the cache
+:func:`mission.pipeline.run_survey` reads.  Then it runs :func:`~mission.pipeline.run_survey`
+itself, in the same warm process: the daemon starts it ahead of the survey as
+:func:`live_standby`, which imports OpenCV, torch and CasADi and then waits for its survey.
+``dropzone survey`` runs the same ``run_survey`` with an empty cache: the result is the same,
+only later.
 
 The live part can only save time, never change a result: it reads committed frames, writes
 cache entries atomically, and whatever it did not get to (it fell behind, a frame would not
@@ -125,6 +126,7 @@ def _watch(bundle_dir: Path, out_dir: Path, config: Config, go: Any, status: dic
             step = matcher.add(frame)
             status["frames"] += 1
             status["pairs"] += step.pairs_tried
+            status["checkpoints"] += step.checkpoint_registered is not None
             status["busy_s"] = round(status["busy_s"] + time.perf_counter() - t0, 3)
     watcher.new_records()
     status["behind"] = watcher.listed - status["frames"]
@@ -136,13 +138,14 @@ def live_survey(bundle_dir: str | Path, out_dir: str | Path, config: Config, ora
     """Per-frame work while ``go`` (a multiprocessing Event) is unset, then :func:`run_survey`.
 
     Returns the :class:`~mission.pipeline.SurveyResult`; ``report["live"]`` says what the live
-    part did (``frames``, ``pairs``, ``busy_s``, ``behind`` at the end of capture, ``capture_cpu_s``
+    part did (``frames``, ``pairs``, registration ``checkpoints``, ``busy_s``, ``behind`` at the end
+    of capture, ``capture_cpu_s``
     this process's CPU seconds until then, ``error``).
     """
     from mission.pipeline import run_survey
 
     bundle_dir, out_dir = Path(bundle_dir), Path(out_dir)
-    status: dict[str, Any] = {"mode": "live", "frames": 0, "pairs": 0, "busy_s": 0.0, "behind": 0}
+    status: dict[str, Any] = {"mode": "live", "frames": 0, "pairs": 0, "checkpoints": 0, "busy_s": 0.0, "behind": 0}
     if go is None:
         raise ValueError("live_survey needs the go event")  # a programming error, not bad input
     if config.reconstruction.backend not in LIVE_BACKENDS or oracle in ("geometry", "all"):
