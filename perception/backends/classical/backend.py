@@ -32,6 +32,7 @@ from perception.backends.classical.checkpoints import (
     checkpoint_sweeper,
     depth_due,
     register_prefix,
+    reuse_swept,
 )
 from perception.backends.classical.confidence import ConfidenceParams, combine_confidence, consistency
 from perception.backends.classical.dense import SweepParams
@@ -45,12 +46,7 @@ from perception.backends.classical.features import (
 )
 from perception.backends.classical.frame_depth import DepthSweeper, FrameDepth, dense_camera, dense_gray
 from perception.backends.classical.pair_geometry import PairGeometry, verify_pair
-from perception.backends.classical.registration import (
-    RegistrationParams,
-    RegistrationStart,
-    SfMState,
-    register_incremental,
-)
+from perception.backends.classical.registration import RegistrationParams, RegistrationStart, register_incremental
 from perception.backends.classical.tracks import build_tracks
 from perception.config import ReconstructionConfig
 from perception.errors import InputError, ReconstructionFailed
@@ -153,7 +149,7 @@ def prefix_checkpoint(m: int, inputs: PrefixInputs, K: np.ndarray, params: Class
                       ) -> RegistrationStart | None:
     """Registration checkpoint of the first ``m`` frames (:mod:`.checkpoints`), from ``cache`` when it holds it."""
     gaps = sorted(pair_gaps(params.window, params.strides))
-    key = checkpoint_key(inputs.digests[:m], params.registration, gaps) if cache is not None else ""
+    key = checkpoint_key(inputs.digests[:m], params.registration, gaps)
     if cache is not None:
         found, cp = cache.get_checkpoint(m, key)
         if found:
@@ -173,7 +169,7 @@ def prefix_depths(cp: RegistrationStart, inputs: PrefixInputs, grays: Sequence[n
     m = cp.n_frames
     due = [r for r in depth_due(m) if cp.registered[r]]
     gaps = sorted(pair_gaps(params.window, params.strides))
-    key = checkpoint_key(inputs.digests[:m], params.registration, gaps) if cache is not None else ""
+    key = checkpoint_key(inputs.digests[:m], params.registration, gaps)
     shape = grays[0].shape[:2] if len(grays) else (0, 0)
     out: dict[int, FrameDepth | None] = {}
     for r in due:
@@ -195,60 +191,6 @@ def prefix_depths(cp: RegistrationStart, inputs: PrefixInputs, grays: Sequence[n
             out[r] = fd
             if cache is not None:
                 cache.put_depth(m, key, r, fd)
-    return out
-
-
-#: A depth map swept at a checkpoint is kept when no neighbour's view of it moved more than this
-#: (dense pixels) between the checkpoint's poses and the final ones; else it is swept again.
-MAX_SWEEP_DRIFT_PX = 0.5
-
-
-def _sweep_drift_px(fd: FrameDepth, r: int, cp: RegistrationStart, s: float, state: SfMState, Kd: np.ndarray) -> float:
-    """How far (dense pixels) the frame's corners and centre at its median depth land in each
-    neighbour under the checkpoint's relative poses (scaled by ``s``) against the final ones."""
-    z = fd.depth[fd.depth > 0]
-    if len(z) == 0:
-        return float("inf")
-    h, w = fd.depth.shape
-    uv1 = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1], [(w - 1) / 2, (h - 1) / 2, 1]], float)
-    X = (uv1 @ np.linalg.inv(Kd).T) * float(np.median(z)) * s
-
-    def project(R: np.ndarray, t: np.ndarray, c: int, scale: float) -> np.ndarray:
-        R_cr = R[c] @ R[r].T
-        x = X @ R_cr.T + scale * (t[c] - R_cr @ t[r])
-        x = x @ Kd.T
-        return x[:, :2] / np.maximum(x[:, 2:], 1e-9)
-
-    return max(float(np.abs(project(cp.R, cp.t, c, s) - project(state.R, state.t, c, 1.0)).max())
-               for c in fd.neighbours)
-
-
-def _reuse_swept(swept: dict[int, tuple[FrameDepth, RegistrationStart]], state: SfMState,
-                 Kd: np.ndarray) -> dict[int, FrameDepth]:
-    """The depth maps swept at checkpoints that still hold, in the final state's scale.
-
-    A sweep is scale-covariant: its depth scales with the baselines to its neighbours, so each map
-    is rescaled by the ratio of its final baselines to the checkpoint's (the final adjustment
-    changes the scale a little, and not uniformly along the track).  It is kept while its
-    neighbours' views of it moved at most :data:`MAX_SWEEP_DRIFT_PX` (else it is swept again).
-    """
-    out: dict[int, FrameDepth] = {}
-    for r, (fd, cp) in swept.items():
-        nb = list(fd.neighbours)
-        if not state.registered[r] or not all(state.registered[c] for c in nb) or \
-                abs(cp.focal_factor - state.focal_factor) > 1e-9:
-            continue
-        c_cp = -np.einsum("nji,nj->ni", cp.R[[r, *nb]], cp.t[[r, *nb]])
-        c_f = -np.einsum("nji,nj->ni", state.R[[r, *nb]], state.t[[r, *nb]])
-        b_cp = float(np.linalg.norm(c_cp[1:] - c_cp[0], axis=1).sum())
-        if b_cp <= 0:
-            continue
-        s = float(np.linalg.norm(c_f[1:] - c_f[0], axis=1).sum()) / b_cp
-        drift = _sweep_drift_px(fd, r, cp, s, state, Kd)
-        log.debug("frame %d: swept at the checkpoint of %d frames, scale %.5f, drift %.2f px", r, cp.n_frames, s,
-                  drift)
-        if drift <= MAX_SWEEP_DRIFT_PX:
-            out[r] = fd.scaled(s)
     return out
 
 
@@ -358,7 +300,7 @@ def _reconstruct(frames: Sequence[Frame], camera: CameraModel, config: Reconstru
     Kd, _ = dense_camera(state.Kf, (ww, wh), prm.dense_scale)
     dw, dh = dsize
     depth_w = np.zeros((n, dh, dw), np.float32)
-    stats: dict[int, FrameDepth] = _reuse_swept(swept, state, Kd)
+    stats: dict[int, FrameDepth] = reuse_swept(swept, state, Kd)
     reg_idx = np.flatnonzero(state.registered)
     todo = [int(r) for r in reg_idx if int(r) not in stats]
     sweeper = DepthSweeper(state.R, state.t, state.registered, state.points, state.point_ok, tracks, Kd, gray_d,

@@ -17,13 +17,14 @@ pairs are bit-identical to computed ones), so the result does not depend on whic
 from __future__ import annotations
 
 import hashlib
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from perception.backends.classical.dense import SweepParams
-from perception.backends.classical.frame_depth import DepthSweeper
+from perception.backends.classical.frame_depth import DepthSweeper, FrameDepth
 from perception.backends.classical.pair_geometry import PairGeometry
 from perception.backends.classical.registration import (
     RegistrationParams,
@@ -35,8 +36,10 @@ from perception.backends.classical.registration import (
 )
 from perception.backends.classical.tracks import Tracks, build_tracks
 
-__all__ = ["PrefixInputs", "LOOKAHEAD", "checkpoint_sizes", "checkpoint_key", "depth_due", "register_prefix",
-           "checkpoint_sweeper"]
+__all__ = ["PrefixInputs", "LOOKAHEAD", "MAX_SWEEP_DRIFT_PX", "checkpoint_sizes", "checkpoint_key", "depth_due",
+           "register_prefix", "checkpoint_sweeper", "reuse_swept"]
+
+log = logging.getLogger("perception.backends.classical")
 
 #: A frame's depth is swept at the first checkpoint that holds this many frames after it (its
 #: neighbours on both sides: at survey speeds the best ones are 1-3 frames away).
@@ -104,3 +107,57 @@ def checkpoint_sweeper(cp: RegistrationStart, inputs: PrefixInputs, K: np.ndarra
     triangulate(state, tracks, params, only_new=False)
     return DepthSweeper(state.R, state.t, state.registered, state.points, state.point_ok, tracks, Kd, grays,
                         sweep, depth_margin, median_filter)
+
+
+#: A depth map swept at a checkpoint is kept when no neighbour's view of it moved more than this
+#: (dense pixels) between the checkpoint's poses and the final ones; else it is swept again.
+MAX_SWEEP_DRIFT_PX = 0.5
+
+
+def sweep_drift_px(fd: FrameDepth, r: int, cp: RegistrationStart, s: float, state: SfMState, Kd: np.ndarray) -> float:
+    """How far (dense pixels) the frame's corners and centre at its median depth land in each
+    neighbour under the checkpoint's relative poses (scaled by ``s``) against the final ones."""
+    z = fd.depth[fd.depth > 0]
+    if len(z) == 0:
+        return float("inf")
+    h, w = fd.depth.shape
+    uv1 = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1], [(w - 1) / 2, (h - 1) / 2, 1]], float)
+    X = (uv1 @ np.linalg.inv(Kd).T) * float(np.median(z)) * s
+
+    def project(R: np.ndarray, t: np.ndarray, c: int, scale: float) -> np.ndarray:
+        R_cr = R[c] @ R[r].T
+        x = X @ R_cr.T + scale * (t[c] - R_cr @ t[r])
+        x = x @ Kd.T
+        return x[:, :2] / np.maximum(x[:, 2:], 1e-9)
+
+    return max(float(np.abs(project(cp.R, cp.t, c, s) - project(state.R, state.t, c, 1.0)).max())
+               for c in fd.neighbours)
+
+
+def reuse_swept(swept: dict[int, tuple[FrameDepth, RegistrationStart]], state: SfMState,
+                 Kd: np.ndarray) -> dict[int, FrameDepth]:
+    """The depth maps swept at checkpoints that still hold, in the final state's scale.
+
+    A sweep is scale-covariant: its depth scales with the baselines to its neighbours, so each map
+    is rescaled by the ratio of its final baselines to the checkpoint's (the final adjustment
+    changes the scale a little, and not uniformly along the track).  It is kept while its
+    neighbours' views of it moved at most :data:`MAX_SWEEP_DRIFT_PX` (else it is swept again).
+    """
+    out: dict[int, FrameDepth] = {}
+    for r, (fd, cp) in swept.items():
+        nb = list(fd.neighbours)
+        if not state.registered[r] or not all(state.registered[c] for c in nb) or \
+                abs(cp.focal_factor - state.focal_factor) > 1e-9:
+            continue
+        c_cp = -np.einsum("nji,nj->ni", cp.R[[r, *nb]], cp.t[[r, *nb]])
+        c_f = -np.einsum("nji,nj->ni", state.R[[r, *nb]], state.t[[r, *nb]])
+        b_cp = float(np.linalg.norm(c_cp[1:] - c_cp[0], axis=1).sum())
+        if b_cp <= 0:
+            continue
+        s = float(np.linalg.norm(c_f[1:] - c_f[0], axis=1).sum()) / b_cp
+        drift = sweep_drift_px(fd, r, cp, s, state, Kd)
+        log.debug("frame %d: swept at the checkpoint of %d frames, scale %.5f, drift %.2f px", r, cp.n_frames, s,
+                  drift)
+        if drift <= MAX_SWEEP_DRIFT_PX:
+            out[r] = fd.scaled(s)
+    return out
