@@ -16,6 +16,10 @@ Bundles are scored two ways: *pooled* (one confusion over all bundles' pixels) a
 per-bundle mean is the figure to compare a survey's ``miou`` with; pooling lets a class that is
 rare in one bundle (a car of a few hundred pixels) borrow its IoU from the bundles where it is
 large (seeds 200–202: 0.552 pooled, 0.423 per bundle; seeds 203–205: 0.468, 0.471).
+With ``--depth-noise`` the bundles are scored a second time with cues from their true depth given
+the classical reconstruction's blur, noise and holes (:mod:`perception.segmentation.depth_noise`,
+the same draw for every model), a stand-in for a survey's reconstructed depth on bundles the
+reconstruction does not register.
 
     python benchmarks/eval_terrain_confusion.py --model old=/tmp/old.pt --model new=weights.pt \
         --bundles B1 B2 --brighton ../shared/data/brighton_beach --md OUT.md
@@ -26,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import zlib
 from collections import defaultdict
 from pathlib import Path
 
@@ -35,6 +40,7 @@ import numpy as np
 from perception.bundle import read_bundle
 from perception.groundtruth import read_depth, read_label, read_poses_csv, read_terrain
 from perception.segmentation.classical import ClassicalParams, working_image
+from perception.segmentation.depth_noise import DepthNoise, perturb_depth
 from perception.segmentation.height_cues import height_cues
 from perception.segmentation.masks import resize_labels
 from perception.segmentation.terrain_classifier import TerrainClassifier, load_classifier
@@ -58,7 +64,8 @@ def _predict(clf: TerrainClassifier, small: np.ndarray, cues, params: ClassicalP
     return np.where(regions >= 0, lut[np.clip(regions, 0, None)], 0)
 
 
-def bundle_confusion(clf: TerrainClassifier, bundles: list[str], params: ClassicalParams) -> np.ndarray:
+def bundle_confusion(clf: TerrainClassifier, bundles: list[str], params: ClassicalParams,
+                     noise: DepthNoise | None = None) -> np.ndarray:
     conf = np.zeros((C, C), np.int64)
     for b in bundles:
         bundle = read_bundle(b, check_images=False)
@@ -67,8 +74,10 @@ def bundle_confusion(clf: TerrainClassifier, bundles: list[str], params: Classic
         pose = dict(zip(pidx.tolist(), T, strict=True))
         for pos, rec in enumerate(bundle.frames):
             small = working_image(bundle.load_frame(pos).image, params.working_scale)
-            cues = height_cues(read_depth(gt / "depth" / f"{rec.index:06d}.npy"), bundle.camera.K, pose[rec.index],
-                               small.shape[:2], params.height)
+            depth = read_depth(gt / "depth" / f"{rec.index:06d}.npy")
+            if noise is not None:
+                depth = perturb_depth(depth, np.random.default_rng([zlib.crc32(Path(b).name.encode()), pos, 31]), noise)
+            cues = height_cues(depth, bundle.camera.K, pose[rec.index], small.shape[:2], params.height)
             pred = _predict(clf, small, cues, params)
             truth = resize_labels(read_label(gt / "labels" / f"{rec.index:06d}.png"), *small.shape[:2])
             ok = truth > 0
@@ -140,20 +149,24 @@ def main() -> int:
     ap.add_argument("--model", action="append", required=True, help="NAME=PATH (repeatable)")
     ap.add_argument("--bundles", nargs="*", default=[])
     ap.add_argument("--brighton", default=None)
+    ap.add_argument("--depth-noise", action="store_true",
+                    help="also score the bundles with cues from reconstruction-like noisy depth")
     ap.add_argument("--md", default=None, help="write the markdown here too")
     a = ap.parse_args()
     params = ClassicalParams()
     parts = []
+    variants = ((None, DepthNoise()) if a.depth_noise else (None,)) if a.bundles else ()
     for spec in a.model:
         name, path = spec.split("=", 1)
         clf = load_classifier(path)
-        if a.bundles:
-            confs = [bundle_confusion(clf, [b], params) for b in a.bundles]
+        for noise in variants:
+            confs = [bundle_confusion(clf, [b], params, noise) for b in a.bundles]
             c = np.sum(confs, axis=0)
             per = per_bundle_miou(confs)
-            parts.append(markdown(f"{name} on held-out photo-textured bundles ({len(a.bundles)})", c)
+            cues = "" if noise is None else ", cues from noisy depth"
+            parts.append(markdown(f"{name} on held-out photo-textured bundles ({len(a.bundles)}){cues}", c)
                          + f"\nmean of the per-bundle mIoU (as a survey is scored): {per:.3f}\n")
-            print(name, "held-out mIoU pooled", round(miou(c)[0], 3), "per bundle", round(per, 3), flush=True)
+            print(name, f"held-out{cues} mIoU pooled", round(miou(c)[0], 3), "per bundle", round(per, 3), flush=True)
         if a.brighton:
             for runtime, label in ((False, "640x360"), (True, "survey scale 370x208")):
                 c = brighton_confusion(clf, Path(a.brighton), params, runtime)

@@ -25,17 +25,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="torch seed")
     p.add_argument("--bank", default=None, help="data folder of the texture bank's photos (../shared/data): "
                    "adds colour-only regions cut from its train crops")
+    p.add_argument("--depth-noise", action="store_true",
+                   help="compute the height cues from true depth given the classical reconstruction's blur, "
+                   "noise and holes (perception/segmentation/depth_noise.py) on 3 of 4 frames")
     p.add_argument("--bank-per-class", type=int, default=400, help="texture-bank regions per class")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from perception.segmentation.depth_noise import DepthNoise
     from perception.segmentation.terrain_classifier import PatchSpec, Samples, fit_classifier, fit_patch_classifier
     from perception.segmentation.training import bundle_samples
 
     t0 = time.perf_counter()
     spec = PatchSpec(args.patches, args.patch_px) if args.model == "cnn" else PatchSpec(1, 8)  # mlp: no patches
-    samples = bundle_samples(args.bundles, frame_step=args.frame_step, patches=spec, seed=args.seed)
+    noise = DepthNoise() if args.depth_noise else None
+    samples = bundle_samples(args.bundles, frame_step=args.frame_step, patches=spec, seed=args.seed, depth_noise=noise)
     n_bank = 0
     if args.bank is not None:
         from mission.sim.texture_bank import load_bank
@@ -52,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     meta = {"model": args.model, "bundles": [str(b) for b in args.bundles], "frame_step": args.frame_step,
             "epochs": epochs, "patches": [spec.n_patches, spec.size_px] if args.model == "cnn" else None,
             "members": args.members if args.model == "mlp" else None,
-            "seed": args.seed, "bank": args.bank, "bank_regions": n_bank, "samples": rep.samples,
+            "seed": args.seed, "depth_noise": None if noise is None else repr(noise), "bank": args.bank,
+            "bank_regions": n_bank, "samples": rep.samples,
             "class_counts": rep.class_counts, "train_accuracy": rep.train_accuracy}
     path = clf.save(args.out, meta)
     print(json.dumps({"out": str(path), **meta, "seconds": round(time.perf_counter() - t0, 1)}))

@@ -5,6 +5,9 @@ Every ``frame_step``-th frame of each bundle is processed like the classical bac
 ground-truth class (nearest-neighbour downsampled labels).  With ``height`` the regions also
 get height cues from the bundle's ground-truth depth and poses (``groundtruth/depth/``,
 ``poses.csv``), standing in for the metric reconstruction the pipeline passes at run time.
+With ``depth_noise`` (:mod:`~perception.segmentation.depth_noise`) that depth is first given the
+reconstruction's blur, noise and holes on all but ``clean_share`` of the frames, so the cues the
+model learns look like the ones a survey computes.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from perception.bundle import read_bundle
 from perception.errors import InputError
 from perception.groundtruth import read_depth, read_label, read_poses_csv
 from perception.segmentation.classical import ClassicalParams, working_image
+from perception.segmentation.depth_noise import DepthNoise, perturb_depth
 from perception.segmentation.height_cues import HeightCues, height_cues
 from perception.segmentation.masks import resize_labels
 from perception.segmentation.proposals import RegionProposer
@@ -30,9 +34,11 @@ log = logging.getLogger("dropzone.segmentation")
 
 
 def bundle_samples(bundles: Sequence[str | Path], params: ClassicalParams | None = None, frame_step: int = 2,
-                   height: bool = True, patches: PatchSpec | None = None, seed: int = 0) -> Samples:
+                   height: bool = True, patches: PatchSpec | None = None, seed: int = 0,
+                   depth_noise: DepthNoise | None = None) -> Samples:
     """Descriptors, class ids and patches (:class:`PatchSpec`, random centres from ``seed``) of
-    the labelled regions of ``bundles``."""
+    the labelled regions of ``bundles``; ``depth_noise`` perturbs the true depth of the height
+    cues (per frame from ``seed``, the bundle's position and the frame's)."""
     params = params or ClassicalParams()
     rng = np.random.default_rng([seed, 22])
     if frame_step < 1:
@@ -41,7 +47,7 @@ def bundle_samples(bundles: Sequence[str | Path], params: ClassicalParams | None
     pp = params.proposer
     if not isinstance(pp, RegionProposer):
         raise InputError("train-terrain: training regions come from the classical RegionProposer")
-    for b in bundles:
+    for bi, b in enumerate(bundles):
         bundle = read_bundle(b, check_images=False)
         gt = bundle.groundtruth
         if gt is None or not (gt / "labels").is_dir():
@@ -66,6 +72,10 @@ def bundle_samples(bundles: Sequence[str | Path], params: ClassicalParams | None
                 if rec.index not in poses:
                     raise InputError(f"train-terrain: {gt}/poses.csv has no pose of frame {rec.index}")
                 depth = read_depth(gt / "depth" / f"{rec.index:06d}.npy")
+                if depth_noise is not None:
+                    frame_rng = np.random.default_rng([seed, 23, bi, pos])
+                    if frame_rng.random() >= depth_noise.clean_share:
+                        depth = perturb_depth(depth, frame_rng, depth_noise)
                 cues = height_cues(depth, bundle.camera.K, poses[rec.index], small.shape[:2], params.height)
             regions = pp.labels(small, None if cues is None else cues.above)
             parts.append(training_samples(small, regions, truth_small, cues=cues, patches=patches, rng=rng))
