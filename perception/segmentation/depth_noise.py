@@ -4,12 +4,13 @@ The classifier learns its height cues from a bundle's true depth, but in a surve
 the reconstruction, whose depth is smoother and noisier (``weights/README.md``): on flat grass
 ``above`` reads 0.13-0.16 m instead of 0.04 and ``rough`` 0.03-0.08 m instead of 0.005-0.02.
 :func:`perturb_depth` gives a true depth map those errors, measured on two train-split bundles at
-480x360 (culvert seed 150 at 28 m, field seed 152 at 16 m; recon depth 320x240 against truth):
+480x360 (culvert seed 150 at 28 m, field seed 152 at 16 m; recon depth 320x240 against truth,
+``benchmarks/recon_depth_error.py``):
 
 * the window of the depth matching: the recon is closest to the truth blurred with a Gaussian of
   2-3 px (320 px wide) — residual std 0.21 -> 0.17 m (culvert), 0.12 -> 0.10 m (field);
-* per-pixel noise, correlated over ~1.4 px (autocorrelation 0.85 / 0.60 / 0.22 / 0.0 at lags
-  1 / 2 / 4 / 8 px) with std 0.24-0.36 % of the depth (1.4826 MAD on flat ground) and a heavy
+* per-pixel noise, correlated over ~1.4 px (autocorrelation 0.86 / 0.63 / 0.28-0.35 / 0.06-0.14
+  at lags 1 / 2 / 4 / 8 px) with std 0.24-0.36 % of the depth (1.4826 MAD on flat ground) and a heavy
   tail (2-3.5 % of flat pixels beyond 3 of those std, a Gaussian has 0.3 %);
 * a low-frequency part of 0.1-0.2 % of the depth (std of the residual blurred at 40 px);
 * holes (confidence < 0.5): 2.5-28 % of a frame (medians 5 % and 15 %), 35-60 % of them within
