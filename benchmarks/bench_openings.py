@@ -121,8 +121,8 @@ def run_to_segment(bundle: Path, work: Path, oracle: str | None) -> dict:
     got: dict = {}
     real = pipeline._segment
 
-    def spy(run: pipeline._Run, recon):  # type: ignore[no-untyped-def]
-        cloud = real(run, recon)
+    def spy(run: pipeline._Run, recon, *rest):  # type: ignore[no-untyped-def]  # rest: the views dict
+        cloud = real(run, recon, *rest)
         got.update(recon=recon, cloud=cloud)
         return cloud
 

@@ -265,6 +265,8 @@ def test_bad_view_and_opening_params_are_refused() -> None:
     with pytest.raises(InputError):
         _params(min_face_m=3.0)  # above max_face_m
     with pytest.raises(InputError):
+        _params(min_recess_shallow_m=0.6)  # deeper than a shaft's min_recess_views_m
+    with pytest.raises(InputError):
         ViewParams(min_size_m=5.0)  # above max_size_m
 
 
@@ -273,6 +275,78 @@ def test_a_mouth_is_recessed_below_the_ground_not_below_walls_and_roofs() -> Non
 
     p = OpeningParams()
     assert _views_geometry(0.9, 0.6, 0.6, p) == "shaft"
+    assert _views_geometry(0.9, 0.45, 0.45, p) == "shallow shaft"
+    assert _views_geometry(0.9, 0.35, 0.35, p) is None
     assert _views_geometry(0.7, 1.3, 1.2, p) == "mouth"  # a culvert in an embankment
     assert _views_geometry(0.7, 1.3, 0.3, p) is None  # a dark nook whose ring is high only with roofs
     assert _views_geometry(0.5, 1.3, 1.2, p) is None  # open on half its sides
+
+
+def _pit(depth_m: float, post: bool = False):  # type: ignore[no-untyped-def]
+    """Flat ground with a 1.2 m square pit ``depth_m`` deep at SHAFT; with ``post`` a 0.3 m wide
+    ridge rises 1 m above the ground across its middle (a dark bush over a shadowed gap)."""
+    cx, cy, half = SHAFT
+
+    def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        z = np.zeros_like(x)
+        inside = (np.abs(x - cx) <= half) & (np.abs(y - cy) <= half)
+        z[inside] = -depth_m
+        if post:
+            z[inside & (np.abs(x - cx) <= 0.15)] = 1.0
+        return z
+
+    return height
+
+
+def test_a_shallow_shaft_only_the_frames_found_needs_to_look_clearly_dark() -> None:
+    """The stereo measures a 0.5 m vent at 0.45 m: a shaft that shallow counts only when clearly
+    dark in the frames; painted barely dark it is refused, and at 0.4 m min recess it is no shaft."""
+    h = _pit(0.45)
+    centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
+    cloud = _cloud(None, labelled=False, height=h)
+    found, judged = best_opening(cloud, 5000, views=_views(centres, None, SHAFT, height=h))
+    assert found is not None, [e.verdict for e in judged]
+    assert found.target.method == "views" and 0.4 <= found.recess_m < 0.5 and found.image >= 0.6
+    assert np.hypot(*(found.target.xyz[:2] - SHAFT[:2])) < 0.3
+    faint, judged = best_opening(cloud, 5000, views=_views(centres, None, SHAFT, height=h, dark_grey=70.0))
+    assert faint is None and any("shallow shaft only the frames found must look clearly dark" in e.verdict
+                                 for e in judged), [e.verdict for e in judged]
+    strict, judged = best_opening(cloud, 5000, views=_views(centres, None, SHAFT, height=h),
+                                  params=_params(min_recess_shallow_m=0.5))
+    assert strict is None and any("no shaft" in e.verdict for e in judged)
+
+
+def test_a_dark_candidate_whose_points_rise_above_the_ground_is_an_object_not_a_void() -> None:
+    """Enclosed, recessed and dark in every frame, but part of it rises 1 m above the ground
+    around it (as a dark bush did on an erased culvert layout): vetoed; without the veto it passed."""
+    h = _pit(0.8, post=True)
+    centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
+    cloud = _cloud(None, labelled=False, height=h)
+    found, judged = best_opening(cloud, 5000, views=_views(centres, None, SHAFT, height=h))
+    assert found is None
+    near = [e for e in judged if np.hypot(*(e.target.xyz[:2] - SHAFT[:2])) < 0.5]
+    assert near and "above the ground around it" in near[0].verdict and near[0].protrusion_m > 0.5
+    loose, judged = best_opening(cloud, 5000, views=_views(centres, None, SHAFT, height=h),
+                                 params=_params(max_protrusion_m=5.0))
+    assert loose is not None, [e.verdict for e in judged]
+
+
+def test_a_deep_void_the_classifier_labels_survives_frames_that_find_it_not_dark() -> None:
+    """A 1.2 m pit labelled opening (p = 0.8) whose frames show plain bright grass there (a lit
+    concrete pipe): credible at half confidence; a shallower one, or with the classifier short of
+    ``min_classified_void``, is vetoed by the frames as before."""
+    centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
+    deep = _pit(1.2)
+    found, judged = best_opening(_cloud(SHAFT, labelled=True, height=deep), 5000,
+                                 views=_views(centres, None, None, height=deep))
+    assert found is not None, [e.verdict for e in judged]
+    assert found.frames_dark == 0 and found.target.method != "views" and found.recess_m >= 1.0
+    assert 0.3 <= found.confidence <= 0.5
+    strict, judged = best_opening(_cloud(SHAFT, labelled=True, height=deep), 5000,
+                                  views=_views(centres, None, None, height=deep),
+                                  params=_params(min_classified_void=0.95))
+    assert strict is None and "dark or barred in only 0" in judged[0].verdict
+    shallow = _pit(0.8)
+    found, judged = best_opening(_cloud(SHAFT, labelled=True, height=shallow), 5000,
+                                 views=_views(centres, None, None, height=shallow))
+    assert found is None and "dark or barred in only 0" in judged[0].verdict

@@ -15,9 +15,11 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   ``floor_percentile`` of its points, not their median: plane-sweep stereo smooths a 1 m void
   towards its rim (its matching window straddles it), so the real reconstruction sees a bowl
   whose median lies on its side.  A candidate only the frames found must be a shaft
-  (``min_enclosure_views``, ``min_recess_views_m``) or a mouth recessed ``min_recess_mouth_m``
+  (``min_enclosure_views``, ``min_recess_views_m``; down to ``min_recess_shallow_m`` when clearly
+  dark: weaker geometry needs stronger appearance) or a mouth recessed ``min_recess_mouth_m``
   (an entrance's height) into a slope, enclosed on ``min_enclosure`` and clearly dark
-  (``min_image_mouth``): a recess open on one side is common in rough ground;
+  (``min_image_mouth``): a recess open on one side is common in rough ground; and its points must
+  stay below the ground around it (``max_protrusion_m``: a dark bush encloses its own shadow);
 * **vetoes**: vehicle points close around it; well above the local ground and no face in a slope
   (a roof or vehicle top); points spanning over ``max_face_m`` of height (a tree); a long strip
   (``max_strip_m``, ``max_aspect``: a ditch the classifier took for an opening); a side below
@@ -28,7 +30,9 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
 * **the frames' vote** (where geometry allows an entrance): each frame that sees the candidate is
   probed for darkness below its local background and for a grate's periodic bars; it must be dark
   or barred in at least ``min_consistency`` of them.  One agreeing frame is weak evidence: it
-  halves the confidence and needs an enclosed void (no face).
+  halves the confidence and needs an enclosed void (no face).  A deep void the classifier labels
+  opening (``min_classified_void``; enclosed as a shaft, recessed as a mouth) survives frames that
+  do not find it dark (a lit concrete pipe), at half confidence.
 
 Appearance = 1 - (1 - classifier) (1 - image) (either may carry it, both raise it); confidence =
 appearance x (0.5 + 0.5 x geometric score) x consistency (agreeing / seeing frames, halved for one
@@ -77,9 +81,17 @@ class OpeningParams:
     #: a candidate only the frames found (no classifier support) must be a shaft: enclosed all round
     min_enclosure_views: float = 0.85
     min_recess_views_m: float = 0.5
+    #: ... or a shallower shaft (the stereo measures a 0.5 m vent at 0.45-0.5 m), clearly dark
+    min_recess_shallow_m: float = 0.4
     #: ... or a mouth recessed this deep into a slope (enclosed on ``min_enclosure``), clearly dark
     min_recess_mouth_m: float = 1.0
     min_image_mouth: float = 0.6
+    #: a void's points stay below its rim: a candidate only the frames found whose top rises this far
+    #: above the ground around it is an object (a dark bush, a bin), whatever encloses it
+    max_protrusion_m: float = 0.3
+    #: a deep void (a shaft's enclosure, a mouth's recess) the classifier labels opening at this
+    #: probability needs no dark frames (a lit concrete pipe is not dark); their dissent halves it
+    min_classified_void: float = 0.5
     min_face_m: float = 0.8
     max_face_m: float = 2.5
     min_slope_share: float = 0.25
@@ -106,7 +118,7 @@ class OpeningParams:
         if (self.link_m <= 0 or self.min_points < 1 or not 0 <= self.min_confidence <= 1 or self.min_frames < 1
                 or not 0 <= self.min_consistency <= 1 or self.min_pixels < 0
                 or not 0 < self.min_face_m < self.max_face_m or not 0 <= self.floor_percentile <= 100
-                or not 0 <= self.min_image_mouth <= 1):
+                or not 0 <= self.min_image_mouth <= 1 or not 0 < self.min_recess_shallow_m <= self.min_recess_views_m):
             raise InputError(f"opening params: invalid {self}")
 
 
@@ -130,6 +142,7 @@ class OpeningEvidence:
     frames_dark: int = 0
     frames_seen: int = 0
     image: float = 0.0
+    protrusion_m: float = 0.0
 
     @property
     def credible(self) -> bool:
@@ -250,7 +263,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     close = near[(d >= inner) & (d <= max(p.vehicle_radius_m, inner + 0.5))]
     vehicle = float(np.mean(cloud.class_id[close] == _VEHICLE)) if len(close) else 0.0
     ring = near[(d >= inner) & (d <= p.ring_m[1]) & (cloud.class_id[near] != _VEHICLE)]
-    recess = relief = enclosure = face = above = geometric = 0.0
+    recess = relief = enclosure = face = above = geometric = protrusion = 0.0
     is_face = False
     views_kind: str | None = None
     # the frames must resolve it: a dark spot under min_pixels across is texture or noise
@@ -268,6 +281,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         recess_ground = float(np.median(zr[~not_ground]) - z_open) if (~not_ground).any() else 0.0
         views_kind = _views_geometry(enclosure, recess, recess_ground, p)
         face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
+        protrusion = float(np.percentile(xyz[:, 2], 90) - np.median(zr))
         above = float(z_open - np.percentile(cloud.xyz[ground, 2], 10)) if len(ground) else 0.0
         # a face needs the classifier too: a dark disk on any slope spans height
         is_face = p.min_face_m <= face <= p.max_face_m and enclosure >= p.min_slope_share and classified >= 0.5
@@ -285,6 +299,9 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         elif enclosure < p.min_enclosure and not is_face:
             verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                        f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
+        elif c.centre is not None and views_kind is not None and protrusion > p.max_protrusion_m:
+            verdict = (f"its points rise {protrusion:.2f} m above the ground around it (a bush or an object, "
+                       f"not a void)")
         elif c.centre is not None and views_kind is None:
             short = [f"enclosure {enclosure:.0%} < {p.min_enclosure_views:.0%}"] if enclosure < p.min_enclosure_views \
                 else []
@@ -299,16 +316,21 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     appearance = 1.0 - (1.0 - classified) * (1.0 - image)
     # share of the frames seeing it that agree; one agreeing frame is weak evidence: half weight
     consistency = dark / seen * min(1.0, dark / p.min_frames) if seen else (1.0 if not views else 0.0)
+    deep_void = (c.centre is None and classified >= p.min_classified_void and enclosure >= p.min_enclosure_views
+                 and recess >= p.min_recess_mouth_m)
+    dissent = bool(views) and (dark == 0 or dark < p.min_consistency * seen)
+    if deep_void and dissent:
+        consistency = 0.5
     conf = float(appearance * (0.5 + 0.5 * geometric) * (consistency if verdict is None else 1.0))
     if verdict is not None:
         pass
-    elif views and (dark == 0 or dark < p.min_consistency * seen):
+    elif dissent and not deep_void:
         verdict = f"dark or barred in only {dark} of the {seen} frames that see it"
     elif views and dark < p.min_frames and enclosure < p.min_enclosure:
         verdict = (f"dark in {dark} frame only: weak evidence, which needs a void enclosed on "
                    f"{p.min_enclosure:.0%} of its sides, not a face (enclosure {enclosure:.0%})")
-    elif c.centre is not None and views_kind == "mouth" and image < p.min_image_mouth:
-        verdict = (f"a mouth only the frames found must look clearly dark: image {image:.2f} < "
+    elif c.centre is not None and views_kind in ("mouth", "shallow shaft") and image < p.min_image_mouth:
+        verdict = (f"a {views_kind} only the frames found must look clearly dark: image {image:.2f} < "
                    f"{p.min_image_mouth:.2f}")
     elif conf < p.min_confidence:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
@@ -316,7 +338,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         verdict = "credible"
     target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
     return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
-                           side, dark, seen, image)
+                           side, dark, seen, image, protrusion)
 
 
 def _views_geometry(enclosure: float, recess_m: float, recess_ground_m: float, p: OpeningParams) -> str | None:
@@ -327,6 +349,8 @@ def _views_geometry(enclosure: float, recess_m: float, recess_ground_m: float, p
     also look clearly dark (``min_image_mouth``)."""
     if enclosure >= p.min_enclosure_views and recess_m >= p.min_recess_views_m:
         return "shaft"
+    if enclosure >= p.min_enclosure_views and recess_m >= p.min_recess_shallow_m:
+        return "shallow shaft"
     if enclosure >= p.min_enclosure and recess_ground_m >= p.min_recess_mouth_m:
         return "mouth"
     return None
@@ -432,5 +456,6 @@ def evidence_report(e: OpeningEvidence) -> dict:
             "enclosure": round(e.enclosure, 3), "face_m": round(e.face_m, 3),
             "above_ground_m": round(e.above_ground_m, 3),
             "vehicle_share": round(e.vehicle_share, 3), "side_m": round(e.side_m, 3), "image": round(e.image, 3),
-            "frames_dark": e.frames_dark, "frames_seen": e.frames_seen, "method": e.target.method,
+            "protrusion_m": round(e.protrusion_m, 3), "frames_dark": e.frames_dark, "frames_seen": e.frames_seen,
+            "method": e.target.method,
             "confidence": round(e.confidence, 3), "verdict": e.verdict}
