@@ -350,3 +350,20 @@ def test_a_deep_void_the_classifier_labels_survives_frames_that_find_it_not_dark
     found, judged = best_opening(_cloud(SHAFT, labelled=True, height=shallow), 5000,
                                  views=_views(centres, None, None, height=shallow))
     assert found is None and "dark or barred in only 0" in judged[0].verdict
+
+
+def test_a_mouth_whose_dark_disk_holds_the_slope_above_it_is_not_taken_for_an_object() -> None:
+    """A culvert mouth cut only 1.4 m into the embankment, its shadow spilling onto the slope above:
+    the candidate's points rise above the ground around it, as a bush's do, yet it is a mouth (the
+    veto is a shaft's; v1 of it lost a held-out culvert that way)."""
+
+    def short_cut(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        z = np.clip(y, 0.0, 3.0)
+        z[(np.abs(x) <= 0.8) & (y > -0.3) & (y < 1.4)] = -0.1
+        return z
+
+    cloud = _cloud(None, labelled=False, height=short_cut)
+    centres = [(0.0, -1.0), (2.0, -1.0), (4.0, -1.0)]
+    found, judged = best_opening(cloud, 5000, views=_views(centres, None, MOUTH, height=short_cut))
+    assert found is not None, [e.verdict for e in judged]
+    assert found.target.method == "views" and found.protrusion_m > 0.3 and found.enclosure < 0.85

@@ -18,7 +18,7 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   (``min_enclosure_views``, ``min_recess_views_m``; down to ``min_recess_shallow_m`` when clearly
   dark: weaker geometry needs stronger appearance) or a mouth recessed ``min_recess_mouth_m``
   (an entrance's height) into a slope, enclosed on ``min_enclosure`` and clearly dark
-  (``min_image_mouth``): a recess open on one side is common in rough ground; and its points must
+  (``min_image_mouth``): a recess open on one side is common in rough ground; a shaft's points must
   stay below the ground around it (``max_protrusion_m``: a dark bush encloses its own shadow);
 * **vetoes**: vehicle points close around it; well above the local ground and no face in a slope
   (a roof or vehicle top); points spanning over ``max_face_m`` of height (a tree); a long strip
@@ -64,6 +64,8 @@ __all__ = ["OpeningParams", "OpeningEvidence", "OpeningView", "views_from", "jud
 _VEHICLE = 9
 #: vegetation, structure, vehicle: what rises beside a shadow, not the sides of a void in the ground
 _NOT_GROUND = (7, 8, 9)
+#: a shaft's points stay below its rim (``max_protrusion_m``); a mouth's disk holds the slope above it
+_SHAFTS = ("shaft", "shallow shaft")
 
 
 @dataclass(frozen=True)
@@ -86,8 +88,9 @@ class OpeningParams:
     #: ... or a mouth recessed this deep into a slope (enclosed on ``min_enclosure``), clearly dark
     min_recess_mouth_m: float = 1.0
     min_image_mouth: float = 0.6
-    #: a void's points stay below its rim: a candidate only the frames found whose top rises this far
-    #: above the ground around it is an object (a dark bush, a bin), whatever encloses it
+    #: a shaft's points stay below its rim: one only the frames found whose top rises this far above
+    #: the ground around it is an object (a dark bush, a bin), whatever encloses it (not for a mouth,
+    #: whose disk holds the slope it is cut into)
     max_protrusion_m: float = 0.3
     #: a deep void (a shaft's enclosure, a mouth's recess) the classifier labels opening at this
     #: probability needs no dark frames (a lit concrete pipe is not dark); their dissent halves it
@@ -299,7 +302,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         elif enclosure < p.min_enclosure and not is_face:
             verdict = (f"not a void: ground rises {p.min_rise_m:.2f} m around it on only {enclosure:.0%} of sides "
                        f"and its face is {face:.2f} m tall (recess {recess:.2f} m, relief {relief:.2f} m)")
-        elif c.centre is not None and views_kind is not None and protrusion > p.max_protrusion_m:
+        elif c.centre is not None and views_kind in _SHAFTS and protrusion > p.max_protrusion_m:
             verdict = (f"its points rise {protrusion:.2f} m above the ground around it (a bush or an object, "
                        f"not a void)")
         elif c.centre is not None and views_kind is None:
