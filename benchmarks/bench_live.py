@@ -99,7 +99,8 @@ def main() -> None:
             print(f"{mode:6s}: last frame -> plan {r['last_frame_to_plan_s']:6.1f} s (capture {r['capture_s']} s, "
                   f"worker CPU after it {r['cpu_after_last_frame_s']} s); live: {lv.get('mode')}"
                   + (f", {lv.get('frames')} frames / {lv.get('pairs')} pairs / {lv.get('checkpoints')} checkpoints "
-                     f"during capture, {lv.get('behind')} behind" if "frames" in lv else ""), flush=True)
+                     f"/ {lv.get('flows')} flow maps during capture, {lv.get('behind')} behind"
+                     if "frames" in lv else ""), flush=True)
             print(f"        stages {r['timings_s']}", flush=True)
         if len(rows) == 2:
             same = rows[0]["poses"] == rows[1]["poses"] and rows[0]["zone"] == rows[1]["zone"]

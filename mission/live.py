@@ -5,9 +5,10 @@ the daemon's side of it (:func:`collect`).
 watches the bundle being written (``frames.csv`` lists a frame only once its image and the
 odometry covering it are on disk, see :class:`mission.capture.SurveyRecorder`) and hands each new
 frame to :class:`perception.backends.classical.live.LiveMatcher`, which stores features,
-verified pairs, registration checkpoints and their depth maps in ``OUT/cache/`` — the cache
-:func:`mission.pipeline.run_survey` reads.  Then it runs :func:`~mission.pipeline.run_survey`
-itself, in the same warm process: the daemon starts it ahead of the survey as
+verified pairs, registration checkpoints and their depth maps in ``OUT/cache/``, and to
+:class:`perception.segmentation.flow_cache.LiveFlow`, which stores the segmentation's optical flow
+from the frame before — the cache :func:`mission.pipeline.run_survey` reads.  Then it runs
+:func:`~mission.pipeline.run_survey` itself, in the same warm process: the daemon starts it ahead of the survey as
 :func:`live_standby`, which imports OpenCV, torch and CasADi and then waits for its survey.
 ``dropzone survey`` runs the same ``run_survey`` with an empty cache: the result is the same,
 only later.
@@ -100,12 +101,18 @@ def live_standby(progress: Callable[[str, float], None] | None = None, go: Any =
     return live_survey(bundle_dir, out_dir, config, oracle, progress=progress, go=go, poll_s=poll_s, **survey_kwargs)
 
 
-def _watch(bundle_dir: Path, out_dir: Path, config: Config, go: Any, status: dict[str, Any], poll_s: float) -> None:
-    """Feed new frames to the live matcher until ``go`` is set; ``status`` counts what was done."""
+def _watch(bundle_dir: Path, out_dir: Path, config: Config, go: Any, status: dict[str, Any], poll_s: float,
+           oracle: str | None = None) -> None:
+    """Feed new frames to the live matcher (and the segmentation's flow, unless its backend has none
+    or an oracle replaces it) until ``go`` is set; ``status`` counts what was done."""
     from perception.backends.classical.live import LiveMatcher
+    from perception.segmentation.flow_cache import FLOWS_DIRNAME, LiveFlow
 
     watcher = _Watcher(bundle_dir)
     matcher: LiveMatcher | None = None
+    flow = None
+    if config.segmentation.backend in LiveFlow.BACKENDS and oracle not in ("semantics", "all"):
+        flow = LiveFlow(out_dir / CACHE_DIRNAME / FLOWS_DIRNAME, config.segmentation)
     warm = False
     while not go.is_set():
         records = watcher.new_records()
@@ -127,6 +134,8 @@ def _watch(bundle_dir: Path, out_dir: Path, config: Config, go: Any, status: dic
             status["frames"] += 1
             status["pairs"] += step.pairs_tried
             status["checkpoints"] += step.checkpoint_registered is not None
+            if flow is not None:
+                status["flows"] += flow.add(frame)
             status["busy_s"] = round(status["busy_s"] + time.perf_counter() - t0, 3)
     watcher.new_records()
     status["behind"] = watcher.listed - status["frames"]
@@ -138,14 +147,15 @@ def live_survey(bundle_dir: str | Path, out_dir: str | Path, config: Config, ora
     """Per-frame work while ``go`` (a multiprocessing Event) is unset, then :func:`run_survey`.
 
     Returns the :class:`~mission.pipeline.SurveyResult`; ``report["live"]`` says what the live
-    part did (``frames``, ``pairs``, registration ``checkpoints``, ``busy_s``, ``behind`` at the end
-    of capture, ``capture_cpu_s``
+    part did (``frames``, ``pairs``, registration ``checkpoints``, segmentation ``flows`` (maps
+    between consecutive frames), ``busy_s``, ``behind`` at the end of capture, ``capture_cpu_s``
     this process's CPU seconds until then, ``error``).
     """
     from mission.pipeline import run_survey
 
     bundle_dir, out_dir = Path(bundle_dir), Path(out_dir)
-    status: dict[str, Any] = {"mode": "live", "frames": 0, "pairs": 0, "checkpoints": 0, "busy_s": 0.0, "behind": 0}
+    status: dict[str, Any] = {"mode": "live", "frames": 0, "pairs": 0, "checkpoints": 0, "flows": 0, "busy_s": 0.0,
+                              "behind": 0}
     if go is None:
         raise ValueError("live_survey needs the go event")  # a programming error, not bad input
     if config.reconstruction.backend not in LIVE_BACKENDS or oracle in ("geometry", "all"):
@@ -154,7 +164,7 @@ def live_survey(bundle_dir: str | Path, out_dir: str | Path, config: Config, ora
         go.wait()
     else:
         try:
-            _watch(bundle_dir, out_dir, config, go, status, poll_s)
+            _watch(bundle_dir, out_dir, config, go, status, poll_s, oracle)
         except Exception as exc:  # noqa: BLE001 - the batch run computes what the live part did not
             log.warning("live worker stopped after %d frames: %s: %s; the batch run does the rest",
                         status["frames"], type(exc).__name__, exc, exc_info=True)

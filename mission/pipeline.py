@@ -29,6 +29,7 @@ from perception.config import ORACLES, Config, Oracle
 from perception.errors import DropzoneError, InputError, NoSafeZone, ScaleUnobservable
 from perception.groundtruth import read_depth, read_label, read_poses_csv, write_poses_csv
 from perception.maps_io import save_maps_npz
+from perception.segmentation.flow_cache import FLOWS_DIRNAME
 from perception.segmentation.opening_views import OpeningView, view_image, view_size, views_from
 from perception.threads import single_kernel_threads
 from perception.traversability import traversability_map
@@ -163,6 +164,11 @@ def _cache_entries(cache: Path) -> dict[str, int]:
     return {kind: sum(1 for _ in cache.glob(f"*/{kind}/*.npz")) for kind in ("features", "pairs")}
 
 
+def _flow_entries(flows: Path) -> int:
+    """Flow maps in the segmentation's cache (any settings): the live worker's, then the run's too."""
+    return sum(1 for _ in flows.glob("*/*.npz"))
+
+
 def _ground_scale(run: _Run, recon: Reconstruction) -> tuple[Reconstruction, dict[str, Any]]:
     """Metric reconstruction and the report's ``scale`` section, from the platform's odometry."""
     from perception.scale import apply_to_reconstruction, ground_scale
@@ -203,14 +209,17 @@ def _segment(run: _Run, recon: Reconstruction, views: dict[int, Frame]) -> Seman
             views[f.index] = replace(f, image=view_image(f.image, view_size(recon.depth[k].shape)))
 
     frames = _LazyFrames(run.bundle, [k for k, f in enumerate(run.bundle.frames) if f.index in keep], seen)
-    seg = segment(frames, cfg, progress=lambda f: run.progress("segment", 0.8 * f), recon=recon)
+    flows = run.out / CACHE_DIRNAME / FLOWS_DIRNAME
+    flows_before = _flow_entries(flows)
+    seg = segment(frames, cfg, progress=lambda f: run.progress("segment", 0.8 * f), recon=recon, cache_dir=flows)
     atomic.write_npz(run.out / "segmentation.npz", frame_indices=seg.frame_indices, keyframes=seg.keyframes,
                      class_maps=seg.class_maps().astype(np.uint8), instance_maps=seg.instance_maps,
                      n_frames=np.int64(len(run.bundle.frames)))
     lifted = lift_segmentation(recon, seg, cfg.voxel_m, min_conf=cfg.min_depth_conf)
     run.report["segmentation"] = {"backend": seg.backend, "keyframes": len(seg.keyframes), "frames": len(seg),
                                   "instances": seg.n_instances, "map_size": list(seg.instance_maps.shape[1:]),
-                                  "voxel_m": lifted.voxel_m, "voxel_z_m": lifted.voxel_z_m}
+                                  "voxel_m": lifted.voxel_m, "voxel_z_m": lifted.voxel_z_m,
+                                  "flow_maps": {"before": flows_before, "after": _flow_entries(flows)}}
     if lifted.voxel_m > run.config.traversability.d_res:
         log.warning("the survey needs more voxels than the budget: %.2f m voxels leave some %.2f m map cells unknown",
                     lifted.voxel_m, run.config.traversability.d_res)

@@ -124,6 +124,8 @@ async def test_standby_worker_given_a_survey_then_released_reports_its_work(scen
     result, report = await collect(live, run_survey, (bundle, out, cfg), {"stop_after": "reconstruct"})
     assert report["mode"] == "live" and report["frames"] == 8 and report["behind"] == 0
     assert report["checkpoints"] == 2  # at 4 and 7 frames
+    # the segmentation's flow from each frame to the next, made as the frames arrived
+    assert report["flows"] == 7 and len(list((out / CACHE_DIRNAME / "flows").glob("*/*.npz"))) == 7
     before, after = result.report["cache"]["before"], result.report["cache"]["after"]
     # 8 frames <= all_pairs_up_to: the batch run matches all 28 pairs, the live worker had the 22 of gaps 1-4
     assert before == {"features": 8, "pairs": 22} and after == {"features": 8, "pairs": 28}

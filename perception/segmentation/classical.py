@@ -17,8 +17,10 @@ working images, the label layers (N, 2, h, w) int32 and one keyframe's proposal 
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,6 +29,7 @@ from perception.config import SegmentationConfig
 from perception.errors import InputError
 from perception.segmentation.discovery import Discovery, DiscoveryParams, Proposer, discover
 from perception.segmentation.flow import ChainedFlowPropagator
+from perception.segmentation.flow_cache import FlowMapCache
 from perception.segmentation.height_cues import HeightCueParams, HeightCues, recon_height_cues
 from perception.segmentation.masks import Proposals
 from perception.segmentation.proposals import RegionProposer
@@ -36,6 +39,8 @@ from perception.threads import single_kernel_threads
 from perception.types import Frame, Reconstruction
 
 __all__ = ["ClassicalParams", "ClassicalBackend", "working_image", "working_images", "instance_class_probs"]
+
+log = logging.getLogger("dropzone.segmentation")
 
 
 @dataclass(frozen=True)
@@ -135,15 +140,16 @@ class ClassicalBackend:
         return DiscoveryParams(c.keyframe_delta, c.nms_iou, c.covered_drop)
 
     def segment(self, frames: Sequence[Frame], progress: Callable[[float], None] | None = None,
-                recon: Reconstruction | None = None) -> SegmentationResult:
+                recon: Reconstruction | None = None, cache_dir: Path | None = None) -> SegmentationResult:
         """Segment ``frames`` (all one size); a metric ``recon`` (matched by frame index) adds
-        height cues to the classifier, frames it lacks are classified by colour alone.  Every
-        numerical kernel (OpenCV, OpenBLAS, torch) runs on one thread (:mod:`perception.threads`)."""
+        height cues to the classifier, frames it lacks are classified by colour alone.  Flow maps
+        are read from and added to ``cache_dir`` when given (:mod:`~perception.segmentation.flow_cache`).
+        Every numerical kernel (OpenCV, OpenBLAS, torch) runs on one thread (:mod:`perception.threads`)."""
         with single_kernel_threads():
-            return self._segment(frames, progress, recon)
+            return self._segment(frames, progress, recon, cache_dir)
 
     def _segment(self, frames: Sequence[Frame], progress: Callable[[float], None] | None,
-                 recon: Reconstruction | None) -> SegmentationResult:
+                 recon: Reconstruction | None, cache_dir: Path | None) -> SegmentationResult:
         p = self.params
         small, indices = working_images(frames, p)
         hw = small[0].shape[:2]
@@ -163,8 +169,11 @@ class ClassicalBackend:
                 c = cues(t)
                 return rp(image, None if c is None else c.above)
 
-        prop = ChainedFlowPropagator(p.flow_preset, p.fb_max_err_px)
+        flows = None if cache_dir is None else FlowMapCache(cache_dir, p.flow_preset, p.fb_max_err_px)
+        prop = ChainedFlowPropagator(p.flow_preset, p.fb_max_err_px, flows)
         disc = discover(small, p.proposer, prop, self.discovery_params(), progress, len(small), propose_at)
+        if flows is not None:
+            log.info("segmentation flow maps: %d from the cache, %d computed", flows.hits, flows.misses)
         probs = instance_class_probs(disc, small, self.classifier, cues)
         return SegmentationResult(
             np.ascontiguousarray(disc.layers[:, 0]), np.ascontiguousarray(disc.layers[:, 1]), probs, disc.keyframes,

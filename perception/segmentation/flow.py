@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from perception.errors import InputError
+from perception.segmentation.flow_cache import FlowMap, FlowMapCache
 
 __all__ = ["FlowPropagator", "ChainedFlowPropagator", "fb_consistent_backward_map"]
 
@@ -57,11 +58,13 @@ class FlowPropagator:
     """Carries integer label layers (L, H, W) from the previous frame to the current one.
 
     ``preset`` is the DIS preset (ultrafast | fast | medium); ``max_err_px`` the forward–backward
-    tolerance in pixels of the images passed in.
+    tolerance in pixels of the images passed in; ``cache`` holds maps computed before (the live
+    worker's, :mod:`~perception.segmentation.flow_cache`) and receives the new ones.
     """
 
     preset: str = "medium"
     max_err_px: float = 1.0
+    cache: FlowMapCache | None = None
 
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
@@ -76,10 +79,19 @@ class FlowPropagator:
         # cv2's stub wrongly rejects None for the in/out flow argument
         return self._dis.calc(g0, g1, None), self._dis.calc(g1, g0, None)  # type: ignore[call-overload]
 
+    def backward_map(self, prev: np.ndarray, cur: np.ndarray) -> FlowMap:
+        """:func:`fb_consistent_backward_map` of ``prev`` → ``cur``, from the cache when it has it."""
+        fm = self.cache.get(prev, cur) if self.cache is not None else None
+        if fm is None:
+            fm = FlowMap(*fb_consistent_backward_map(*self.flows(prev, cur), self.max_err_px))
+            if self.cache is not None:
+                self.cache.put(prev, cur, fm)
+        return fm
+
     def propagate(self, prev: np.ndarray, cur: np.ndarray, layers: np.ndarray) -> np.ndarray:
         """Label layers (L, H, W) int32 of ``cur`` given those of ``prev`` (-1 = none)."""
-        fwd, bwd = self.flows(prev, cur)
-        mx, my, valid = fb_consistent_backward_map(fwd, bwd, self.max_err_px)
+        fm = self.backward_map(prev, cur)
+        mx, my, valid = fm.mx, fm.my, fm.valid
         out = np.empty_like(layers)
         for k, lab in enumerate(layers):
             # float32 holds ids exactly up to 2**24
@@ -108,8 +120,8 @@ class ChainedFlowPropagator(FlowPropagator):
             ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
             self._mx, self._my = xs, ys
             self._valid = np.ones((h, w), np.uint8)
-        fwd, bwd = self.flows(prev, cur)
-        mx, my, valid = fb_consistent_backward_map(fwd, bwd, self.max_err_px)
+        fm = self.backward_map(prev, cur)
+        mx, my, valid = fm.mx, fm.my, fm.valid
         self._mx = cv2.remap(self._mx, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         self._my = cv2.remap(self._my, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         chain = cv2.remap(self._valid, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)

@@ -10,6 +10,7 @@ import importlib
 import logging
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from perception.config import SegmentationConfig
 from perception.errors import ConfigError, InputError, SegmentationFailed
@@ -20,7 +21,7 @@ __all__ = ["BACKENDS", "segment", "get_backend"]
 
 log = logging.getLogger("dropzone.segmentation")
 
-#: name -> "module:class"; the class takes the config and has ``segment(frames, progress, recon)``.
+#: name -> "module:class"; the class takes the config and has ``segment(frames, progress, recon, cache_dir)``.
 BACKENDS: dict[str, str] = {
     "classical": "perception.segmentation.classical:ClassicalBackend",
     "sam": "perception.segmentation.sam_backend:SamBackend",
@@ -42,14 +43,16 @@ def segment(
     config: SegmentationConfig | None = None,
     progress: Callable[[float], None] | None = None,
     recon: Reconstruction | None = None,
+    cache_dir: Path | None = None,
 ) -> SegmentationResult:
-    """Temporally consistent instances and terrain classes of ``frames`` (in capture order)."""
+    """Temporally consistent instances and terrain classes of ``frames`` (in capture order);
+    ``cache_dir`` keeps per-frame work a backend can reuse (the flow maps, also the live worker's)."""
     config = config or SegmentationConfig()
     if len(frames) == 0:
         raise InputError("segmentation: no frames to segment")
     backend = get_backend(config)
     t0 = time.perf_counter()
-    result = backend.segment(frames, progress=progress, recon=recon)
+    result = backend.segment(frames, progress=progress, recon=recon, cache_dir=cache_dir)
     if result.n_instances == 0:
         raise SegmentationFailed(f"segmentation ({config.backend}): no instance in {len(frames)} frames")
     log.info("segmentation %s: %d frames, %d keyframes, %d instances, %.2f s", config.backend, len(frames),

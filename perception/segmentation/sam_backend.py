@@ -136,8 +136,9 @@ class Sam2Backend(ClassicalBackend):
         self.last_prompts = 0
 
     def segment(self, frames: Sequence[Frame], progress: Callable[[float], None] | None = None,
-                recon: Reconstruction | None = None) -> SegmentationResult:
-        """Segment ``frames`` (all one size); ``recon`` is not needed by this backend."""
+                recon: Reconstruction | None = None, cache_dir: Path | None = None) -> SegmentationResult:
+        """Segment ``frames`` (all one size); ``recon`` is not needed by this backend, nor
+        ``cache_dir`` (its propagation is SAM 2's, not the cached optical flow)."""
         p = self.params
         small, indices = working_images(frames, p)
         with Sam2VideoPropagator(self.predictor, small) as prop:
