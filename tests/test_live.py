@@ -54,6 +54,21 @@ def test_streamed_features_and_pairs_give_the_batch_reconstruction(scene, tmp_pa
     _same(batch, cached)
 
 
+def test_a_survey_that_matches_every_pair_registers_from_scratch(scene, tmp_path):
+    """8 frames <= all_pairs_up_to: every pair is matched, and registration uses them all from the
+    start instead of the checkpoints (gap pairs only; starting from them lost brighton_beach's scale)."""
+    prm = ClassicalParams(all_pairs_up_to=8)
+    live = LiveMatcher(scene.camera, tmp_path, CFG, prm)
+    for f in scene.frames:
+        live.add(f)  # the live worker cannot know the survey stays this short: it makes them anyway
+    cache = open_cache(tmp_path, scene.camera, CFG, prm)
+    cached = reconstruct_classical(scene.frames, scene.camera, CFG, params=prm, cache=cache)
+    stats = cache.stats.to_report()
+    assert stats["pair_hits"] == 22 and stats["pair_misses"] == 6  # the 6 pairs beyond gap 4 only now
+    assert stats["checkpoint_hits"] == stats["checkpoint_misses"] == stats["depth_hits"] == 0
+    _same(reconstruct_classical(scene.frames, scene.camera, CFG, params=prm), cached)
+
+
 def test_other_settings_and_damaged_entries_miss(scene, tmp_path):
     f = scene.frames[0]
     cache = open_cache(tmp_path, scene.camera, CFG, PRM)

@@ -273,7 +273,10 @@ def _reconstruct(frames: Sequence[Frame], camera: CameraModel, config: Reconstru
     gray_d = [dense_gray(ft.gray, dsize) for ft in feats]
     start: RegistrationStart | None = None
     swept: dict[int, tuple[FrameDepth, RegistrationStart]] = {}  # frame -> depth at a checkpoint, its poses
-    for m in checkpoint_sizes(n):  # what the live worker did during the capture, or the same now
+    # What the live worker did during the capture, or the same now.  A survey that matches every
+    # pair (at most all_pairs_up_to frames) registers from scratch with them all: the checkpoints
+    # hold the gap pairs only, and starting from them lost brighton_beach's scale fit (18 frames).
+    for m in checkpoint_sizes(n) if n > prm.all_pairs_up_to else []:
         start = prefix_checkpoint(m, inputs, K, prm, start, cache)
         if start is not None:
             for r, fd in prefix_depths(start, inputs, gray_d, K, (ww, wh), prm, cache).items():
