@@ -135,7 +135,9 @@ def test_a_dark_mouth_in_an_embankment_the_classifier_missed_is_found_from_the_f
     found, judged = best_opening(cloud, 5000, views=_views(centres, None, MOUTH, height=_embankment))
     assert found is not None, [e.verdict for e in judged]
     assert found.target.method == "views" and 0.6 <= found.enclosure < 0.85 and found.recess_m >= 1.0
-    assert np.hypot(*(found.target.xyz[:2] - MOUTH[:2])) < 0.5
+    # the entrance is the face, not the dark inside seen behind it: the blob's rim on its open (south) side
+    rim = np.array([MOUTH[0], MOUTH[1] - MOUTH[2]])
+    assert np.hypot(*(found.target.xyz[:2] - rim)) < 0.2 and found.target.xyz[2] < 0.0
     shaft_only, judged = best_opening(cloud, 5000, views=_views(centres, None, MOUTH, height=_embankment),
                                       params=_params(min_recess_mouth_m=5.0))
     assert shaft_only is None and any("no shaft" in e.verdict for e in judged)
@@ -314,6 +316,27 @@ def test_a_shallow_shaft_only_the_frames_found_needs_to_look_clearly_dark() -> N
     strict, judged = best_opening(cloud, 5000, views=_views(centres, None, SHAFT, height=h),
                                   params=_params(min_recess_shallow_m=0.5))
     assert strict is None and any("no shaft" in e.verdict for e in judged)
+
+
+def test_a_shallow_shaft_needs_to_look_darker_than_a_deep_one() -> None:
+    """Dark at image 0.70 (as the dark tip of a water channel was, 0.45 m deep, on a held-out culvert
+    layout): refused as a 0.45 m shaft (``min_image_shallow``), credible at the mouth's 0.6 and as a
+    0.8 m shaft, which needs no particular darkness."""
+    centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
+    shallow = _pit(0.45)
+    cloud = _cloud(None, labelled=False, height=shallow)
+    views = _views(centres, None, SHAFT, height=shallow, dark_grey=60.0)
+    found, judged = best_opening(cloud, 5000, views=views)
+    assert found is None
+    near = [e for e in judged if np.hypot(*(e.target.xyz[:2] - SHAFT[:2])) < 0.5]
+    assert near and 0.6 < near[0].image < 0.8 and "shallow shaft only the frames found must look clearly dark: " \
+        "image 0.70 < 0.80" in near[0].verdict, [e.verdict for e in judged]
+    lenient, _ = best_opening(cloud, 5000, views=views, params=_params(min_image_shallow=0.6))
+    assert lenient is not None and lenient.target.method == "views"
+    deep = _pit(0.8)
+    found, judged = best_opening(_cloud(None, labelled=False, height=deep), 5000,
+                                 views=_views(centres, None, SHAFT, height=deep, dark_grey=60.0))
+    assert found is not None and found.image < 0.8, [e.verdict for e in judged]
 
 
 def test_a_dark_candidate_whose_points_rise_above_the_ground_is_an_object_not_a_void() -> None:

@@ -16,8 +16,8 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   towards its rim (its matching window straddles it), so the real reconstruction sees a bowl
   whose median lies on its side.  A candidate only the frames found must be a shaft
   (``min_enclosure_views``, ``min_recess_views_m``; down to ``min_recess_shallow_m`` when clearly
-  dark: weaker geometry needs stronger appearance) or a mouth recessed ``min_recess_mouth_m``
-  (an entrance's height) into a slope, enclosed on ``min_enclosure`` and clearly dark
+  dark, ``min_image_shallow``: weaker geometry needs stronger appearance) or a mouth recessed
+  ``min_recess_mouth_m`` (an entrance's height) into a slope, enclosed on ``min_enclosure`` and clearly dark
   (``min_image_mouth``): a recess open on one side is common in rough ground; a shaft's points must
   stay below the ground around it (``max_protrusion_m``: a dark bush encloses its own shadow);
 * **vetoes**: vehicle points close around it; well above the local ground and no face in a slope
@@ -32,7 +32,10 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   or barred in at least ``min_consistency`` of them.  One agreeing frame is weak evidence: it
   halves the confidence and needs an enclosed void (no face).  A deep void the classifier labels
   opening (``min_classified_void``; enclosed as a shaft, recessed as a mouth) survives frames that
-  do not find it dark (a lit concrete pipe), at half confidence.
+  do not find it dark (a lit concrete pipe), at half confidence;
+* **where**: a candidate's point is its centre (blobs) or medoid (a classifier cluster), but a mouth
+  only the frames found is reported at its face, the dark blob's rim on its open side: seen from
+  above, the dark part is the inside of the pipe behind the face.
 
 Appearance = 1 - (1 - classifier) (1 - image) (either may carry it, both raise it); confidence =
 appearance x (0.5 + 0.5 x geometric score) x consistency (agreeing / seeing frames, halved for one
@@ -88,6 +91,9 @@ class OpeningParams:
     #: ... or a mouth recessed this deep into a slope (enclosed on ``min_enclosure``), clearly dark
     min_recess_mouth_m: float = 1.0
     min_image_mouth: float = 0.6
+    #: ... and a shallow shaft darker still: 0.4-0.5 m is little more than the stereo's noise on rough
+    #: ground (the dark tip of a water channel measured 0.45 m at image 0.65; vents 0.88)
+    min_image_shallow: float = 0.8
     #: a shaft's points stay below its rim: one only the frames found whose top rises this far above
     #: the ground around it is an object (a dark bush, a bin), whatever encloses it (not for a mouth,
     #: whose disk holds the slope it is cut into)
@@ -121,7 +127,8 @@ class OpeningParams:
         if (self.link_m <= 0 or self.min_points < 1 or not 0 <= self.min_confidence <= 1 or self.min_frames < 1
                 or not 0 <= self.min_consistency <= 1 or self.min_pixels < 0
                 or not 0 < self.min_face_m < self.max_face_m or not 0 <= self.floor_percentile <= 100
-                or not 0 <= self.min_image_mouth <= 1 or not 0 < self.min_recess_shallow_m <= self.min_recess_views_m):
+                or not 0 <= self.min_image_mouth <= 1 or not 0 <= self.min_image_shallow <= 1
+                or not 0 < self.min_recess_shallow_m <= self.min_recess_views_m):
             raise InputError(f"opening params: invalid {self}")
 
 
@@ -332,16 +339,24 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     elif views and dark < p.min_frames and enclosure < p.min_enclosure:
         verdict = (f"dark in {dark} frame only: weak evidence, which needs a void enclosed on "
                    f"{p.min_enclosure:.0%} of its sides, not a face (enclosure {enclosure:.0%})")
-    elif c.centre is not None and views_kind in ("mouth", "shallow shaft") and image < p.min_image_mouth:
+    elif c.centre is not None and views_kind in ("mouth", "shallow shaft") and image < _min_image(views_kind, p):
         verdict = (f"a {views_kind} only the frames found must look clearly dark: image {image:.2f} < "
-                   f"{p.min_image_mouth:.2f}")
+                   f"{_min_image(views_kind, p):.2f}")
     elif conf < p.min_confidence:
         verdict = f"confidence {conf:.2f} below {p.min_confidence:.2f}"
     else:
         verdict = "credible"
+    if views_kind == "mouth" and c.centre is not None:
+        rep = _on_face(cloud, index, rep, c.radius_m, cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND),
+                       z_open - rep[2], p.min_rise_m)
     target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
     return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
                            side, dark, seen, image, protrusion)
+
+
+def _min_image(views_kind: str, p: OpeningParams) -> float:
+    """How dark a candidate only the frames found must look: the shallower its geometry, the darker."""
+    return p.min_image_shallow if views_kind == "shallow shaft" else p.min_image_mouth
 
 
 def _views_geometry(enclosure: float, recess_m: float, recess_ground_m: float, p: OpeningParams) -> str | None:
@@ -359,23 +374,54 @@ def _views_geometry(enclosure: float, recess_m: float, recess_ground_m: float, p
     return None
 
 
-def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
-               sectors: int = 8, min_sectors: int = 4) -> float:
-    """Share of the ground sectors of ``rel`` (N, 3), positions relative to the opening, split in
-    ``sectors`` azimuths, whose median height rises ``min_rise_m`` above the opening's height
-    ``z_open_rel``.  A sector that is mostly not ground (``not_ground`` (N,): a wall, a bush, a
-    vehicle) neither encloses nor counts, so a vent beside a wall is judged on its open sides and
-    a shadow at a wall's foot on the flat ground before it; fewer than ``min_sectors`` ground
-    sectors (a ring seen in part) give 0."""
+def _on_face(cloud: SemanticCloud, index: _Index, centre: np.ndarray, radius_m: float, rel: np.ndarray,
+             not_ground: np.ndarray, z_open_rel: float, min_rise_m: float) -> np.ndarray:
+    """A mouth's entrance (3,): the frames see the dark inside of the pipe, behind its face, so the face
+    is the dark blob's rim on its open side, ``radius_m`` from ``centre`` towards :func:`_open_side`
+    (held-out culverts: 0.31-1.41 m -> 0.22-1.06 m from the true face); its height is the cloud's
+    median there.  ``centre`` itself where no side is open."""
+    u = _open_side(rel, not_ground, z_open_rel, min_rise_m)
+    if u is None:
+        return centre
+    xy = centre[:2] + radius_m * u
+    near = np.asarray(index.tree.query_ball_point(xy, 0.3), dtype=np.int64)
+    z = float(np.median(cloud.xyz[near, 2])) if len(near) >= 3 else float(centre[2])
+    return np.array([xy[0], xy[1], z])
+
+
+def _sectors(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
+             sectors: int = 8) -> list[tuple[float, bool]]:
+    """``(azimuth, rises)`` of each ground sector of ``rel`` (N, 3), positions relative to the
+    opening, split in ``sectors`` azimuths: whether its median height rises ``min_rise_m`` above the
+    opening's height ``z_open_rel``.  A sector with under 3 points or mostly not ground
+    (``not_ground`` (N,): a wall, a bush, a vehicle) is left out."""
     k = np.floor((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
-    high, seen = 0, 0
+    out = []
     for s in range(sectors):
         sel = k == s
         if sel.sum() < 3 or not_ground[sel].mean() >= 0.5:
             continue
-        seen += 1
-        high += int(np.median(rel[sel, 2]) - z_open_rel >= min_rise_m)
-    return high / seen if seen >= min_sectors else 0.0
+        out.append((-np.pi + (s + 0.5) * 2 * np.pi / sectors, bool(np.median(rel[sel, 2]) - z_open_rel >= min_rise_m)))
+    return out
+
+
+def _enclosure(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float,
+               sectors: int = 8, min_sectors: int = 4) -> float:
+    """Share of the ground sectors (:func:`_sectors`) that rise above the opening.  A sector that is
+    mostly not ground neither encloses nor counts, so a vent beside a wall is judged on its open
+    sides and a shadow at a wall's foot on the flat ground before it; fewer than ``min_sectors``
+    ground sectors (a ring seen in part) give 0."""
+    got = _sectors(rel, not_ground, z_open_rel, min_rise_m, sectors)
+    return sum(r for _, r in got) / len(got) if len(got) >= min_sectors else 0.0
+
+
+def _open_side(rel: np.ndarray, not_ground: np.ndarray, z_open_rel: float, min_rise_m: float) -> np.ndarray | None:
+    """Unit vector (2,) towards the mean azimuth of the ground sectors that do not rise (a mouth's
+    downhill side, where its face is), or None when every sector rises or they cancel out."""
+    az = [a for a, rises in _sectors(rel, not_ground, z_open_rel, min_rise_m) if not rises]
+    v = np.array([np.cos(az).sum(), np.sin(az).sum()]) if az else np.zeros(2)
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-6 else None
 
 
 def _view_candidates(tree: cKDTree, blobs: list[Blob], views: Sequence[OpeningView], taken: np.ndarray,
