@@ -378,8 +378,8 @@ def _on_face(cloud: SemanticCloud, index: _Index, centre: np.ndarray, radius_m: 
              not_ground: np.ndarray, z_open_rel: float, min_rise_m: float) -> np.ndarray:
     """A mouth's entrance (3,): the frames see the dark inside of the pipe, behind its face, so the face
     is the dark blob's rim on its open side, ``radius_m`` from ``centre`` towards :func:`_open_side`
-    (held-out culverts: 0.31-1.41 m -> 0.22-1.06 m from the true face); its height is the cloud's
-    median there.  ``centre`` itself where no side is open."""
+    (culverts of the held-out and tuning seeds: 0.46-1.16 m -> 0.45-0.74 m from the true face); its
+    height is the cloud's median there.  ``centre`` itself where no side is open."""
     u = _open_side(rel, not_ground, z_open_rel, min_rise_m)
     if u is None:
         return centre
