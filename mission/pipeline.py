@@ -228,19 +228,20 @@ def _segment(run: _Run, recon: Reconstruction, views: dict[int, Frame]) -> Seman
 
 def _targets(
     cloud: SemanticCloud, override: tuple[float, float, float] | None, hint: tuple[float, float, float] | None,
-    max_points: int, views: Sequence[OpeningView] | None = None,
+    max_points: int, views: Sequence[OpeningView] | None = None, voxel_m: float = 0.1,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """The hidden entrance to plan for, best first: ``--target``, then the credible opening found
     from appearance and geometry in the cloud and the frames ``views`` (perception/segmentation/openings.py),
-    then the survey's ``target_hint`` when none is credible; and every opening candidate with its evidence."""
-    from perception.segmentation.openings import best_opening, evidence_report
+    then the survey's ``target_hint`` when none is credible; and every opening candidate with its evidence.
+    ``voxel_m``: the cloud's ground voxel edge, on which a candidate's cover is judged."""
+    from perception.segmentation.openings import OpeningParams, best_opening, evidence_report
     from perception.segmentation.targets import targets_report
 
     def point(xyz: tuple[float, float, float], method: str) -> dict[str, Any]:
         return {"class": 10, "instance": -1, "xyz": [float(v) for v in xyz], "confidence": None, "method": method}
 
     targets = [point(override, "override")] if override is not None else []
-    found, judged = best_opening(cloud, max_points, views=views)
+    found, judged = best_opening(cloud, max_points, OpeningParams(cover_cell_m=voxel_m), views=views)
     if found is not None:
         entry = targets_report([found.target])[0]
         targets.append({**entry, "confidence": found.confidence, "evidence": evidence_report(found)})
@@ -362,7 +363,8 @@ def _run_stages(
         rest = [k for k, f in enumerate(b.frames) if f.index not in decoded]
         views = views_from(recon, [*decoded.values(), *_LazyFrames(b, rest)])
         run.report["targets"], run.report["opening_candidates"] = _targets(
-            cloud, target_xyz, b.meta.target_hint, config.segmentation.medoid_max_points, views)
+            cloud, target_xyz, b.meta.target_hint, config.segmentation.medoid_max_points, views,
+            run.report.get("segmentation", {}).get("voxel_m", config.segmentation.voxel_m))
     if stop_after == "segment":
         return None
 

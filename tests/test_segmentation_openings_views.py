@@ -84,6 +84,33 @@ def test_a_dark_shaft_the_classifier_missed_is_found_from_two_frames() -> None:
     assert rep["frames_dark"] == 2 and 0 < rep["confidence"] <= 1 and rep["verdict"] == "credible"
 
 
+def test_a_void_judged_on_the_stereos_holes_is_refused() -> None:
+    """The same dark shaft with half of its cells missing from the cloud (at a survey's edge, where
+    2-3 frames see the ground, the stereo leaves holes): refused; a coarser cloud (0.2 m voxels, as
+    a large survey's) with every cell kept is found when judged on its own voxel edge."""
+    views = _views([(0.0, 0.0), (3.0, 0.0)], SHAFT, SHAFT)
+    full = _cloud(SHAFT, labelled=False)
+    x, y = full.xyz[:, 0], full.xyz[:, 1]
+    disk = np.hypot(x - SHAFT[0], y - SHAFT[1]) <= 0.9
+    holes = disk & ((np.round(x / 0.1).astype(int) + np.round(y / 0.1).astype(int)) % 2 == 0)
+    keep = ~holes
+    holed = SemanticCloud(full.xyz[keep], full.class_id[keep], full.instance_id[keep], full.confidence[keep],
+                          full.class_prob[keep])
+    found, judged = best_opening(holed, 5000, views=views)
+    assert found is None
+    near = [e for e in judged if np.hypot(*(e.target.xyz[:2] - SHAFT[:2])) < 0.5]
+    assert near and "the cloud covers only" in near[0].verdict, [e.verdict for e in judged]
+    lenient, _ = best_opening(holed, 5000, views=views, params=_params(min_cover=0.3))
+    assert lenient is not None and lenient.target.method == "views"
+    coarse = np.isclose(np.round(x / 0.1) % 2, 0) & np.isclose(np.round(y / 0.1) % 2, 0)
+    cloud = SemanticCloud(full.xyz[coarse], full.class_id[coarse], full.instance_id[coarse],
+                          full.confidence[coarse], full.class_prob[coarse])
+    found, judged = best_opening(cloud, 5000, views=views, params=_params(cover_cell_m=0.2))
+    assert found is not None and found.target.method == "views", [e.verdict for e in judged]
+    fine, _ = best_opening(cloud, 5000, views=views)  # judged on 0.1 m cells, a 0.2 m lattice covers 1/4
+    assert fine is None
+
+
 def test_one_frame_is_weak_evidence_half_the_confidence_of_two() -> None:
     cloud = _cloud(SHAFT, labelled=True)
     two, _ = best_opening(cloud, 5000, views=_views([(0.0, 0.0), (3.0, 0.0)], SHAFT, SHAFT))

@@ -24,7 +24,9 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   (a roof or vehicle top); points spanning over ``max_face_m`` of height (a tree); a long strip
   (``max_strip_m``, ``max_aspect``: a ditch the classifier took for an opening); a side below
   ``min_side_m`` or ``min_pixels`` of the frames' ground sample distance (a handful of dark voxels,
-  or a spot the frames cannot resolve).  **Roof vents are never targets**, however dark: the UGV
+  or a spot the frames cannot resolve); for a candidate only the frames found, its own points
+  covering under ``min_cover`` of its disk (a void judged on the stereo's holes, as at a survey's
+  edge, which only 2-3 frames see).  **Roof vents are never targets**, however dark: the UGV
   is lowered to the ground and cannot reach a roof; only a mouth's face in a slope may rise above
   the local ground;
 * **the frames' vote** (where geometry allows an entrance): each frame that sees the candidate is
@@ -98,6 +100,12 @@ class OpeningParams:
     #: the ground around it is an object (a dark bush, a bin), whatever encloses it (not for a mouth,
     #: whose disk holds the slope it is cut into)
     max_protrusion_m: float = 0.3
+    #: a candidate only the frames found is judged on its own points, so they must cover its disk
+    #: (this share of the cloud's cells there): a false void in the stereo's holes at a survey's edge,
+    #: seen by 2-3 frames, covered 0.47-0.52 of its disk; the entrances found 0.90-0.97
+    min_cover: float = 0.75
+    #: ... on cells of the cloud's ground voxel edge (the pipeline passes the lifted cloud's)
+    cover_cell_m: float = 0.1
     #: a deep void (a shaft's enclosure, a mouth's recess) the classifier labels opening at this
     #: probability needs no dark frames (a lit concrete pipe is not dark); their dissent halves it
     min_classified_void: float = 0.5
@@ -128,7 +136,8 @@ class OpeningParams:
                 or not 0 <= self.min_consistency <= 1 or self.min_pixels < 0
                 or not 0 < self.min_face_m < self.max_face_m or not 0 <= self.floor_percentile <= 100
                 or not 0 <= self.min_image_mouth <= 1 or not 0 <= self.min_image_shallow <= 1
-                or not 0 < self.min_recess_shallow_m <= self.min_recess_views_m):
+                or not 0 < self.min_recess_shallow_m <= self.min_recess_views_m or not 0 <= self.min_cover <= 1
+                or self.cover_cell_m <= 0):
             raise InputError(f"opening params: invalid {self}")
 
 
@@ -304,6 +313,10 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
             verdict = f"its points span {face:.1f} m of height (a tree or a wall, not a void)"
         elif side < min_side:
             verdict = f"too small for an entrance (side {side:.2f} m < {min_side:.2f} m)"
+        elif c.centre is not None and (cover := _cover(cloud.xyz[members, :2], rep[:2], max(c.radius_m, 0.3),
+                                                       p.cover_cell_m)) < p.min_cover:
+            verdict = (f"the cloud covers only {cover:.0%} of it (< {p.min_cover:.0%}): a void judged on the "
+                       f"stereo's holes")
         elif length > p.max_strip_m and length > p.max_aspect * width:
             verdict = f"a strip {length:.1f} m long and {width:.1f} m wide (a ditch or a gutter, not an entrance)"
         elif enclosure < p.min_enclosure and not is_face:
@@ -352,6 +365,20 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
     return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
                            side, dark, seen, image, protrusion)
+
+
+def _cover(own_xy: np.ndarray, centre_xy: np.ndarray, radius_m: float, cell_m: float) -> float:
+    """Share of the ``cell_m`` cells of the disk of ``radius_m`` about ``centre_xy`` that hold one of
+    the points ``own_xy`` (N, 2)."""
+    k = int(np.ceil(radius_m / cell_m))
+    g = (np.arange(-k, k) + 0.5) * cell_m
+    cx, cy = np.meshgrid(g, g)
+    inside = np.hypot(cx, cy) <= radius_m
+    if not inside.any():
+        return 1.0
+    occupied = set(map(tuple, np.floor((own_xy - centre_xy) / cell_m).astype(np.int64)))
+    cells = np.floor(np.c_[cx[inside], cy[inside]] / cell_m).astype(np.int64)
+    return float(np.mean([tuple(v) in occupied for v in cells]))
 
 
 def _min_image(views_kind: str, p: OpeningParams) -> float:
