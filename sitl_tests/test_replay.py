@@ -104,9 +104,12 @@ def test_survey_log_replays_every_frame_with_its_timing(sitl_data):
     # 2 % slower was seen beside two busy loops (11782 messages in 5.3 s); a replay without pacing
     # or at another rate is far outside 3 %
     assert slope == pytest.approx(1.0 / rate, rel=0.03)
-    resid = np.abs(t_rx - (icpt + slope * t_log))
-    # unloaded: 99 % within 1 ms; the bounds leave room for a busy CI machine (2 shared cores)
-    assert np.median(resid) < 0.01 and np.percentile(resid, 90) < 0.05
+    # lateness against the schedule, from the least delayed messages: unloaded 99 % within 1 ms; beside
+    # two busy loops a stall of sender or receiver delayed a whole stretch (median 58 ms off the fit),
+    # so the bounds are loose; a replay without pacing sends 5.3 s of log at once (median ~2.6 s)
+    late = t_rx - t_log / rate
+    late -= np.percentile(late, 1)
+    assert np.median(late) < 0.15 and np.percentile(late, 90) < 0.3
     assert stats.wall_s == pytest.approx(stats.span_s / rate, rel=0.05)
     # the recorded structure survives: LOCAL_POSITION_NED starts only once the EKF uses GPS (t = 40.56 s)
     first_lpn = next(t for t, m in msgs if m.get_type() == "LOCAL_POSITION_NED")

@@ -360,8 +360,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     else:
         verdict = "credible"
     if views_kind == "mouth" and c.centre is not None:
-        rep = _on_face(cloud, index, rep, c.radius_m, cloud.xyz[ring] - rep, np.isin(cloud.class_id[ring], _NOT_GROUND),
-                       z_open - rep[2], p.min_rise_m)
+        rep = _on_face(cloud, index, rep, c.radius_m, cloud.xyz[ring] - rep, not_ground, z_open - rep[2], p.min_rise_m)
     target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
     return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
                            side, dark, seen, image, protrusion)
