@@ -23,36 +23,29 @@ from pathlib import Path
 
 import numpy as np
 
+from mission.sim.synth.truth import TraversabilityCriteria
 from perception.config import ZoneConfig
 from perception.groundtruth import TerrainTruth, read_terrain
 from perception.maps_io import load_maps_npz
 from perception.types import TraversabilityMap
-from planner.zone_metrics import footprint_safe_in_truth
+from planner.zone_metrics import footprint_safe_in_truth, footprint_truth_cells
 from planner.zones import footprint_safe
-
-#: the truth's own thresholds (mission/sim/synth/truth.py TraversabilityCriteria defaults)
-_CLASSES, _SLOPE_DEG, _ROUGH_M, _CLEAR_M = (1, 2, 3), 15.0, 0.05, 0.5
 
 
 def _reasons(truth: TerrainTruth, xy: np.ndarray, radius_m: float) -> set[str]:
-    """Which truth criteria fail on the cells of the footprint disk about ``xy`` (2,)."""
-    r = int(np.ceil(radius_m / truth.res)) + 1
-    i0, j0 = int(np.floor((xy[1] - truth.y0) / truth.res)), int(np.floor((xy[0] - truth.x0) / truth.res))
-    ii, jj = np.meshgrid(np.arange(i0 - r, i0 + r + 1), np.arange(j0 - r, j0 + r + 1), indexing="ij")
-    inside = np.hypot(truth.x0 + (jj + 0.5) * truth.res - xy[0], truth.y0 + (ii + 0.5) * truth.res - xy[1]) <= radius_m
-    inside[r, r] = True
-    ii, jj = ii[inside], jj[inside]
-    on = (ii >= 0) & (ii < truth.class_id.shape[0]) & (jj >= 0) & (jj < truth.class_id.shape[1])
-    if not on.all():
+    """Which truth criteria (:class:`TraversabilityCriteria`, the generator's) fail on the cells of
+    the footprint disk about ``xy`` (2,)."""
+    c = TraversabilityCriteria()
+    ii, jj = footprint_truth_cells(truth, xy, radius_m)
+    if not ((ii >= 0) & (ii < truth.class_id.shape[0]) & (jj >= 0) & (jj < truth.class_id.shape[1])).all():
         return {"off the truth grid"}
-    ii, jj = ii[on], jj[on]
     bad = ~truth.traversable[ii, jj]
     out = set()
-    if (~np.isin(truth.class_id[ii, jj], _CLASSES) & bad).any():
+    if (~np.isin(truth.class_id[ii, jj], c.classes) & bad).any():
         out.add("class")
-    for name, key, fails in (("slope", "slope_deg", lambda v: v > _SLOPE_DEG),
-                             ("roughness", "roughness_m", lambda v: v > _ROUGH_M),
-                             ("clearance", "clearance_m", lambda v: v < _CLEAR_M)):
+    for name, key, fails in (("slope", "slope_deg", lambda v: v > c.slope_max_deg),
+                             ("roughness", "roughness_m", lambda v: v > c.roughness_max_m),
+                             ("clearance", "clearance_m", lambda v: v < c.clearance_min_m)):
         if key in truth.extra and (fails(truth.extra[key][ii, jj]) & bad).any():
             out.add(name)
     return out or {"other"}

@@ -30,6 +30,7 @@ from planner.zones import ZoneSelection
 
 __all__ = [
     "truth_traversable_at",
+    "footprint_truth_cells",
     "footprint_safe_in_truth",
     "path_traversable_in_truth",
     "zone_safety_metrics",
@@ -53,18 +54,23 @@ def truth_traversable_at(truth: TerrainTruth, xy: np.ndarray) -> np.ndarray:
     return out
 
 
-def footprint_safe_in_truth(truth: TerrainTruth, centre_xy: np.ndarray, radius_m: float) -> bool:
-    """Whether the disk of ``radius_m`` about ``centre_xy`` (2,) covers only traversable truth cells."""
+def footprint_truth_cells(truth: TerrainTruth, centre_xy: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of the truth cells whose centre lies in the disk of ``radius_m`` about
+    ``centre_xy`` (2,), the cell under it always included; they may lie off the grid."""
     cx, cy = float(centre_xy[0]), float(centre_xy[1])
     r = int(np.ceil(radius_m / truth.res)) + 1
     i0 = int(np.floor((cy - truth.y0) / truth.res))
     j0 = int(np.floor((cx - truth.x0) / truth.res))
     ii, jj = np.meshgrid(np.arange(i0 - r, i0 + r + 1), np.arange(j0 - r, j0 + r + 1), indexing="ij")
-    xc = truth.x0 + (jj + 0.5) * truth.res
-    yc = truth.y0 + (ii + 0.5) * truth.res
-    inside = np.hypot(xc - cx, yc - cy) <= radius_m
+    inside = np.hypot(truth.x0 + (jj + 0.5) * truth.res - cx, truth.y0 + (ii + 0.5) * truth.res - cy) <= radius_m
     inside[r, r] = True  # the cell under the zone always counts
-    pts = np.stack([xc[inside], yc[inside]], axis=1)
+    return ii[inside], jj[inside]
+
+
+def footprint_safe_in_truth(truth: TerrainTruth, centre_xy: np.ndarray, radius_m: float) -> bool:
+    """Whether the disk of ``radius_m`` about ``centre_xy`` (2,) covers only traversable truth cells."""
+    ii, jj = footprint_truth_cells(truth, centre_xy, radius_m)
+    pts = np.stack([truth.x0 + (jj + 0.5) * truth.res, truth.y0 + (ii + 0.5) * truth.res], axis=1)
     return bool(truth_traversable_at(truth, pts).all())
 
 
