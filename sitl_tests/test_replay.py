@@ -15,6 +15,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from scipy.stats import theilslopes
 
 os.environ["MAVLINK20"] = "1"
 
@@ -153,5 +154,7 @@ def test_hover_log_through_the_cli_gives_enu_odometry(sitl_data):
     # time mapping: the autopilot clock in the replayed stream advances `rate` times faster than arrival
     t_rx = np.array([t_rx for t_rx, _ in lpn])
     boot_s = np.array([m.time_boot_ms for _, m in lpn]) * 1e-3
-    slope = np.polyfit(t_rx, boot_s, 1)[0]
+    # Theil-Sen, not least squares: a stall of sender or receiver beside busy loops (943 ms late, then a
+    # burst to catch up) tilted the least-squares slope to 21.0; the median of pairwise slopes ignores it
+    slope = theilslopes(boot_s, t_rx)[0]
     assert slope == pytest.approx(rate, rel=0.03)  # arrival times carry the receiver's scheduling jitter
