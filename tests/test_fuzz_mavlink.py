@@ -96,10 +96,14 @@ class Harness:
         self.enc: dict[tuple[int, int], object] = {}
 
         async def command_loop_up() -> None:
-            while not self.link._subs:  # noqa: ASYNC110 - waiting on the daemon's own start-up
+            # run() first recovers interrupted surveys in a worker thread, so its command loop
+            # starts after a wall-clock delay (long on a loaded machine): until then commands only
+            # queue, and a case would see no ACK.
+            while self.daemon._tg is None:  # noqa: ASYNC110 - waiting on the daemon's own start-up
                 await asyncio.sleep(0.001)
+            await asyncio.sleep(0)
 
-        self.loop.run_until_complete(asyncio.wait_for(command_loop_up(), 5.0))
+        self.loop.run_until_complete(asyncio.wait_for(command_loop_up(), 60.0))
         self.feed_bytes(self.frame(1, 1, mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)))
         assert self.link.autopilot is not None
