@@ -1,6 +1,8 @@
 """Deployment-zone selection (paper Sec. IV-B.4) with footprint safety and UGV reachability.
 
-Candidates are cells within ``r_max_m`` of the target whose whole landing footprint — every cell the disk of
+Candidates are cells within ``r_max_m`` of the target, and at least ``entrance_keepout_m`` from it (the
+opening's rim, its position error and the UAV's landing error: flat hardware beside a hatch reads as
+good ground), whose whole landing footprint — every cell the disk of
 ``footprint_radius_m`` about the cell centre overlaps — is known, has T >= ``T_th`` everywhere, lies on the
 grid, and keeps ``footprint_radius_m + res/2`` of clearance from every obstacle cell centre (the
 half cell covers the obstacle cell's own extent).  All of that is one erosion of the good-cell mask
@@ -139,7 +141,7 @@ def zone_candidates(tmap: TraversabilityMap, target_xy: np.ndarray, cfg: ZoneCon
     safe, T_mean = footprint_safe(tmap, cfg)
     xc, yc = tmap.cell_centres()
     d = np.hypot(xc[None, :] - target_xy[0], yc[:, None] - target_xy[1])
-    rows, cols = np.nonzero(safe & (d <= cfg.r_max_m))
+    rows, cols = np.nonzero(safe & (d <= cfg.r_max_m) & (d >= cfg.entrance_keepout_m))
     dd, tt = d[rows, cols], T_mean[rows, cols]
     J = zone_score(tt, dd, cfg)
     order = np.lexsort((cols, rows, dd, -J))
@@ -234,7 +236,7 @@ def rank_zones(
     t3 = time.perf_counter()
     selected = next((z for z in zones if z.reachable), None)
     if not len(cands):
-        reason = (f"no candidate: no cell within r_max_m {cfg.r_max_m:.1f} m of the target has a "
+        reason = (f"no candidate: no cell {cfg.entrance_keepout_m:.1f}-{cfg.r_max_m:.1f} m from the target has a "
                   f"{cfg.footprint_radius_m:.2f} m footprint that is known, T >= T_th {cfg.T_th:.2f} and clear")
     elif selected is None:
         reason = f"none reachable: {len(zones)} zone(s) checked, first: {zones[0].reason}"

@@ -42,7 +42,7 @@ def river_map(bridge: bool = False):
 def test_unreachable_zone_behind_water_is_kept_with_reason():
     tmap = river_map()
     target = np.array([13.0, 10.0, 0.0])
-    sel = rank_zones(tmap, target, ZoneConfig(top_k=2, separation_m=2.0))
+    sel = rank_zones(tmap, target, ZoneConfig(top_k=2, separation_m=2.0, entrance_keepout_m=0.0))
     first = sel.zones[0]
     assert first.xyz[0] > 16.0  # the best-scored zone is across the water
     assert not first.reachable and "no passable path" in first.reason
@@ -54,7 +54,7 @@ def test_unreachable_zone_behind_water_is_kept_with_reason():
     assert sel.selected.approach_m <= 1.0  # the near bank reaches the entrance itself
     # A bridge makes the far bank reachable, over a path that crosses on the bridge; J counts that
     # detour (the UGV route, not the straight distance), so a near-bank zone now ranks first.
-    bridged = rank_zones(river_map(bridge=True), target, ZoneConfig(top_k=3, separation_m=2.0))
+    bridged = rank_zones(river_map(bridge=True), target, ZoneConfig(top_k=3, separation_m=2.0, entrance_keepout_m=0.0))
     far = next(z for z in bridged.zones if z.xyz[0] > 16.0)
     assert far.reachable, far.reason
     crossing = far.ugv_path_xy[(far.ugv_path_xy[:, 0] > 14.0) & (far.ugv_path_xy[:, 0] < 16.0)]

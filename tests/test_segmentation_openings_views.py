@@ -112,15 +112,14 @@ def test_a_void_judged_on_the_stereos_holes_is_refused() -> None:
 
 
 def test_one_frame_is_weak_evidence_half_the_confidence_of_two() -> None:
+    """Halved, one dark frame's confidence falls below the default floor: refused, two are credible."""
     cloud = _cloud(SHAFT, labelled=True)
     two, _ = best_opening(cloud, 5000, views=_views([(0.0, 0.0), (3.0, 0.0)], SHAFT, SHAFT))
-    one, _ = best_opening(cloud, 5000, views=_views([(0.0, 0.0)], SHAFT, SHAFT))
-    assert two is not None and one is not None
-    assert one.frames_dark == 1 and two.frames_dark == 2
-    assert one.confidence == pytest.approx(0.5 * two.confidence, rel=1e-6)
-    strict, judged = best_opening(cloud, 5000, views=_views([(0.0, 0.0)], SHAFT, SHAFT),
-                                  params=_params(min_confidence=0.9))
-    assert strict is None and "confidence" in judged[0].verdict
+    alone, judged = best_opening(cloud, 5000, views=_views([(0.0, 0.0)], SHAFT, SHAFT))
+    assert two is not None and two.frames_dark == 2 and two.confidence >= 0.9
+    assert alone is None and "confidence" in judged[0].verdict and judged[0].frames_dark == 1
+    one, _ = best_opening(cloud, 5000, views=_views([(0.0, 0.0)], SHAFT, SHAFT), params=_params(min_confidence=0.3))
+    assert one is not None and one.confidence == pytest.approx(0.5 * two.confidence, rel=1e-6)
 
 
 def _params(**kw: float):
@@ -381,25 +380,15 @@ def test_a_dark_candidate_whose_points_rise_above_the_ground_is_an_object_not_a_
     assert loose is not None, [e.verdict for e in judged]
 
 
-def test_a_deep_void_the_classifier_labels_survives_frames_that_find_it_not_dark() -> None:
-    """A 1.2 m pit labelled opening (p = 0.8) whose frames show plain bright grass there (a lit
-    concrete pipe): credible at half confidence; a shallower one, or with the classifier short of
-    ``min_classified_void``, is vetoed by the frames as before."""
+def test_a_void_the_frames_find_not_dark_is_refused_however_deep_and_labelled() -> None:
+    """A 1.2 m pit labelled opening (p = 0.8) whose frames show plain bright grass there: the frames'
+    dissent refuses it, as for a shallow one (weak evidence is a refusal, not a half-confidence target)."""
     centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
-    deep = _pit(1.2)
-    found, judged = best_opening(_cloud(SHAFT, labelled=True, height=deep), 5000,
-                                 views=_views(centres, None, None, height=deep))
-    assert found is not None, [e.verdict for e in judged]
-    assert found.frames_dark == 0 and found.target.method != "views" and found.recess_m >= 1.0
-    assert 0.3 <= found.confidence <= 0.5
-    strict, judged = best_opening(_cloud(SHAFT, labelled=True, height=deep), 5000,
-                                  views=_views(centres, None, None, height=deep),
-                                  params=_params(min_classified_void=0.95))
-    assert strict is None and "dark or barred in only 0" in judged[0].verdict
-    shallow = _pit(0.8)
-    found, judged = best_opening(_cloud(SHAFT, labelled=True, height=shallow), 5000,
-                                 views=_views(centres, None, None, height=shallow))
-    assert found is None and "dark or barred in only 0" in judged[0].verdict
+    for depth in (1.2, 0.8):
+        pit = _pit(depth)
+        found, judged = best_opening(_cloud(SHAFT, labelled=True, height=pit), 5000,
+                                     views=_views(centres, None, None, height=pit))
+        assert found is None and "dark or barred in only 0" in judged[0].verdict, depth
 
 
 def test_a_mouth_whose_dark_disk_holds_the_slope_above_it_is_not_taken_for_an_object() -> None:

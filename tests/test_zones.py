@@ -47,7 +47,7 @@ def test_ranking_matches_hand_computation():
     T[4, 6] = 1.0
     tmap = make_map(T, res=1.0)
     cfg = ZoneConfig(footprint_radius_m=0.5, T_th=0.6, lam=0.3, r_max_m=10.0, top_k=1, separation_m=0.0,
-                     ugv_half_width_m=0.3, entrance_approach_m=1.0)
+                     ugv_half_width_m=0.3, entrance_approach_m=1.0, entrance_keepout_m=0.0)
     target = np.array([4.5, 4.5, 0.0])  # centre of cell (4, 4)
     c = zone_candidates(tmap, target[:2], cfg)
     # Cell (4, 5): footprint mean (4*0.7 + 1.0)/5 = 0.76, d = 1 -> J = 0.7*0.76 + 0.3*0.9 = 0.802
@@ -67,9 +67,9 @@ def test_ranking_matches_hand_computation():
 
 def test_candidates_respect_r_max_and_threshold():
     tmap = uniform(80, 80)
-    cfg = ZoneConfig(r_max_m=3.0)
+    cfg = ZoneConfig(r_max_m=4.0)
     c = zone_candidates(tmap, np.array([10.0, 10.0]), cfg)
-    assert len(c) > 0 and c.d.max() <= 3.0
+    assert len(c) > 0 and c.d.max() <= 4.0 and c.d.min() >= cfg.entrance_keepout_m
     assert len(zone_candidates(tmap, np.array([10.0, 10.0]), ZoneConfig(T_th=0.85))) == 0
 
 
@@ -95,7 +95,7 @@ def test_separation_and_determinism():
 def test_tie_breaking_prefers_lower_row_then_column():
     tmap = uniform(40, 40)
     # Target on a cell corner: the four cells around it tie on T and d.
-    c = zone_candidates(tmap, np.array([5.0, 5.0]), ZoneConfig())
+    c = zone_candidates(tmap, np.array([5.0, 5.0]), ZoneConfig(entrance_keepout_m=0.0))
     assert (c.rows[0], c.cols[0]) == (19, 19)
     assert (c.rows[1], c.cols[1]) == (19, 20)
     assert (c.rows[2], c.cols[2]) == (20, 19)
@@ -297,3 +297,20 @@ def test_zone_group_reads_report_and_truth(tmp_path):
     t2[tmap.cell_of(path[len(path) // 3])] = False
     write_terrain(truth_dir / "terrain.npz", _truth_from(tmap, t2))
     assert evaluate(out, truth_dir, {"zones": zone_group})["zone_reachable"] is False
+
+
+def test_the_footprint_keeps_out_of_the_entrance_even_where_T_is_best():
+    """A flat slab beside a hatch (its lid, its collar) reads as perfect ground; zones still keep
+    ``entrance_keepout_m`` from the entrance point, whose own position is uncertain by up to a metre."""
+    T = np.full((80, 80), 0.8)
+    T[38:44, 38:44] = 1.0  # the best patch wraps the target
+    tmap = make_map(T)
+    target = np.array([10.0, 10.0, 0.0])
+    near = select_zones(tmap, target, ZoneConfig(entrance_keepout_m=0.0)).selected
+    assert near is not None and np.hypot(*(near.xyz[:2] - target[:2])) < 1.0
+    cfg = ZoneConfig()
+    assert cfg.entrance_keepout_m == 3.0
+    kept = select_zones(tmap, target, cfg)
+    d = np.hypot(*(np.array([z.xyz[:2] for z in kept.zones]) - target[:2]).T)
+    assert kept.selected is not None and d.min() >= cfg.entrance_keepout_m
+    assert d.min() <= cfg.entrance_keepout_m + 0.5  # and no farther than it must
