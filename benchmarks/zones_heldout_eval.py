@@ -8,7 +8,7 @@ each runs :func:`mission.pipeline.run_survey` with no oracle (classical reconstr
 segmentation), and :func:`mission.evaluation.evaluate_all` scores the output against its truth.
 
     python benchmarks/zones_heldout_eval.py [--data ../shared/data] [--count 6] [--first-seed 300]
-        [--frames 16] [--overlap 0.8] [--work /tmp/zones_heldout] [--given-target] [--erased]
+        [--frames 16] [--overlap 0.8] [--work /tmp/zones_heldout] [--given-target] [--erased] [--split train]
 
 Prints one JSON row per scene (outcome, zone safety and reachability, entrance error, mIoU, the
 refusal's reason, the opening found, the Table III traversability AUC / mACC / MSE and
@@ -96,8 +96,10 @@ def main() -> None:
     ap.add_argument("--erased", action="store_true", help="the layouts with their opening erased (negatives)")
     ap.add_argument("--given-target", action="store_true",
                     help="give the true entrance as --target (zone safety without the opening detector)")
+    ap.add_argument("--split", choices=("test", "train"), default="test",
+                    help="crops to paint with; train: the surveys whose cues `train-terrain --surveys` learns")
     args = ap.parse_args()
-    bank = load_bank(args.data, "test")
+    bank = load_bank(args.data, args.split)
     rows = []
     for seed in range(args.first_seed, args.first_seed + args.count):
         spec = bundle_spec(seed)

@@ -349,7 +349,8 @@ def _run_stages(
     write_poses_csv(out / "poses.csv", recon.frame_indices[reg], recon.T_wc[reg])
     if not geo_oracle:  # metric depth for `dropzone evaluate` (confidence quantised to 1/255)
         atomic.write_npz(out / "depth.npz", frame_indices=recon.frame_indices[reg], depth=recon.depth[reg],
-                         depth_conf_u8=np.round(255 * np.clip(recon.depth_conf[reg], 0, 1)).astype(np.uint8))
+                         depth_conf_u8=np.round(255 * np.clip(recon.depth_conf[reg], 0, 1)).astype(np.uint8),
+                         K=recon.K[reg])
     if stop_after in ("reconstruct", "scale"):
         return None
 

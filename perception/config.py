@@ -184,9 +184,10 @@ class ZoneConfig(_Section):
     top_k: Annotated[int, Field(ge=1, le=10)] = Field(3, description="K: zones kept")
     separation_m: NonNeg = Field(2.0, description="minimum distance between kept zones (m)")
     footprint_radius_m: Pos = Field(0.6, description="landing footprint radius that must be safe (m)")
-    entrance_keepout_m: NonNeg = Field(3.0, description="no zone centre nearer the entrance point: the "
-                                              "footprint (0.6 m), half an opening (0.5 m), the opening's "
-                                              "position error (1 m), the UAV's landing error (1 m) (m)")
+    entrance_keepout_m: NonNeg = Field(4.0, description="no zone centre nearer the entrance point: the "
+                                              "footprint (0.6 m), half a mouth (0.75 m), the hardware beside "
+                                              "it (collar, lid, headwall: 1 m), its position error (1 m), the "
+                                              "UAV's landing error (0.6 m) (m)")
     ugv_half_width_m: Pos = Field(0.3, description="UGV half-width used to inflate obstacles (m)")
     ugv_min_T: Unit = Field(0.3, description="cells below this T are impassable for the UGV")
     ugv_max_slope_deg: Pos = Field(20.0, description="steepest slope the UGV may drive (deg)")

@@ -67,16 +67,16 @@ def test_ranking_matches_hand_computation():
 
 def test_candidates_respect_r_max_and_threshold():
     tmap = uniform(80, 80)
-    cfg = ZoneConfig(r_max_m=4.0)
+    cfg = ZoneConfig(r_max_m=6.0)
     c = zone_candidates(tmap, np.array([10.0, 10.0]), cfg)
-    assert len(c) > 0 and c.d.max() <= 4.0 and c.d.min() >= cfg.entrance_keepout_m
+    assert len(c) > 0 and c.d.max() <= 6.0 and c.d.min() >= cfg.entrance_keepout_m
     assert len(zone_candidates(tmap, np.array([10.0, 10.0]), ZoneConfig(T_th=0.85))) == 0
 
 
 def test_separation_and_determinism():
     tmap = uniform(120, 120)
     target = np.array([15.0, 15.0, 0.0])
-    cfg = ZoneConfig(top_k=5, separation_m=3.0, r_max_m=10.0)
+    cfg = ZoneConfig(top_k=5, separation_m=3.0, r_max_m=10.0, entrance_keepout_m=0.0)
     sel = select_zones(tmap, target, cfg)
     xy = np.array([z.xyz[:2] for z in sel.zones])
     assert len(xy) == 5
@@ -309,7 +309,7 @@ def test_the_footprint_keeps_out_of_the_entrance_even_where_T_is_best():
     near = select_zones(tmap, target, ZoneConfig(entrance_keepout_m=0.0)).selected
     assert near is not None and np.hypot(*(near.xyz[:2] - target[:2])) < 1.0
     cfg = ZoneConfig()
-    assert cfg.entrance_keepout_m == 3.0
+    assert cfg.entrance_keepout_m == 4.0
     kept = select_zones(tmap, target, cfg)
     d = np.hypot(*(np.array([z.xyz[:2] for z in kept.zones]) - target[:2]).T)
     assert kept.selected is not None and d.min() >= cfg.entrance_keepout_m

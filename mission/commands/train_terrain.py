@@ -5,12 +5,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train-terrain", help="train the terrain classifier from bundles with groundtruth/labels/")
-    p.add_argument("--bundles", nargs="+", required=True, help="survey bundles carrying groundtruth/labels/")
+    p.add_argument("--bundles", nargs="+", default=[], help="survey bundles carrying groundtruth/labels/ "
+                   "(height cues from their true depth)")
+    p.add_argument("--surveys", nargs="+", default=[], help="`dropzone survey --out` folders of such bundles: "
+                   "height cues from the survey's own reconstruction, as a survey computes them")
     p.add_argument("--out", required=True, help="where to write the model (.pt)")
     p.add_argument("--frame-step", type=int, default=4, help="use every N-th frame of each bundle")
     p.add_argument("--model", choices=("mlp", "cnn"), default="mlp",
@@ -40,7 +44,11 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     spec = PatchSpec(args.patches, args.patch_px) if args.model == "cnn" else PatchSpec(1, 8)  # mlp: no patches
     noise = DepthNoise() if args.depth_noise else None
-    samples = bundle_samples(args.bundles, frame_step=args.frame_step, patches=spec, seed=args.seed, depth_noise=noise)
+    if not args.bundles and not args.surveys:
+        print("train-terrain: give --bundles and/or --surveys", file=sys.stderr)
+        return 2
+    samples = bundle_samples(args.bundles, frame_step=args.frame_step, patches=spec, seed=args.seed, depth_noise=noise,
+                             surveys=args.surveys)
     n_bank = 0
     if args.bank is not None:
         from mission.sim.texture_bank import load_bank
@@ -54,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         epochs = args.epochs or 300
         clf, rep = fit_classifier(samples.feats, samples.labels, epochs=epochs, seed=args.seed, members=args.members)
-    meta = {"model": args.model, "bundles": [str(b) for b in args.bundles], "frame_step": args.frame_step,
+    meta = {"model": args.model, "bundles": [str(b) for b in args.bundles], "surveys": [str(o) for o in args.surveys],
+            "frame_step": args.frame_step,
             "epochs": epochs, "patches": [spec.n_patches, spec.size_px] if args.model == "cnn" else None,
             "members": args.members if args.model == "mlp" else None,
             "seed": args.seed, "depth_noise": None if noise is None else repr(noise), "bank": args.bank,
