@@ -196,6 +196,13 @@ class ZoneConfig(_Section):
     entrance_approach_m: NonNeg = Field(5.0, description="UGV goal: passable ground within this distance of "
                                                   "the entrance, the nearest preferred (m)")
 
+    @model_validator(mode="after")
+    def _ring(self) -> ZoneConfig:
+        if self.entrance_keepout_m >= self.r_max_m:
+            raise ValueError(f"entrance_keepout_m ({self.entrance_keepout_m} m) must be below r_max_m "
+                             f"({self.r_max_m} m): no zone could be chosen")
+        return self
+
 
 class PlannerConfig(_Section):
     """HALO-like deferred-decision landing trajectory (CasADi)."""

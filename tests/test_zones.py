@@ -314,3 +314,10 @@ def test_the_footprint_keeps_out_of_the_entrance_even_where_T_is_best():
     d = np.hypot(*(np.array([z.xyz[:2] for z in kept.zones]) - target[:2]).T)
     assert kept.selected is not None and d.min() >= cfg.entrance_keepout_m
     assert d.min() <= cfg.entrance_keepout_m + 0.5  # and no farther than it must
+
+
+def test_a_keep_out_as_wide_as_the_search_radius_is_refused():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="entrance_keepout_m"):
+        ZoneConfig(r_max_m=4.0)
