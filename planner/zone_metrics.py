@@ -70,8 +70,9 @@ def footprint_truth_cells(truth: TerrainTruth, centre_xy: np.ndarray, radius_m: 
 def footprint_safe_in_truth(truth: TerrainTruth, centre_xy: np.ndarray, radius_m: float) -> bool:
     """Whether the disk of ``radius_m`` about ``centre_xy`` (2,) covers only traversable truth cells."""
     ii, jj = footprint_truth_cells(truth, centre_xy, radius_m)
-    pts = np.stack([truth.x0 + (jj + 0.5) * truth.res, truth.y0 + (ii + 0.5) * truth.res], axis=1)
-    return bool(truth_traversable_at(truth, pts).all())
+    rows, cols = truth.traversable.shape
+    on = (ii >= 0) & (ii < rows) & (jj >= 0) & (jj < cols)
+    return bool(on.all() and truth.traversable[ii, jj].all())
 
 
 def path_traversable_in_truth(

@@ -364,13 +364,14 @@ def _cover(own_xy: np.ndarray, centre_xy: np.ndarray, radius_m: float, cell_m: f
     the points ``own_xy`` (N, 2)."""
     k = int(np.ceil(radius_m / cell_m))
     g = (np.arange(-k, k) + 0.5) * cell_m
-    cx, cy = np.meshgrid(g, g)
-    inside = np.hypot(cx, cy) <= radius_m
+    inside = np.hypot(g[None, :], g[:, None]) <= radius_m
     if not inside.any():
         return 1.0
-    occupied = set(map(tuple, np.floor((own_xy - centre_xy) / cell_m).astype(np.int64)))
-    cells = np.floor(np.c_[cx[inside], cy[inside]] / cell_m).astype(np.int64)
-    return float(np.mean([tuple(v) in occupied for v in cells]))
+    ij = np.floor((own_xy - centre_xy) / cell_m).astype(np.int64) + k  # (col, row) in the 2k x 2k grid
+    ij = ij[((ij >= 0) & (ij < 2 * k)).all(axis=1)]
+    occupied = np.zeros((2 * k, 2 * k), bool)
+    occupied[ij[:, 1], ij[:, 0]] = True
+    return float(occupied[inside].mean())
 
 
 def _min_image(views_kind: str, p: OpeningParams) -> float:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perception.bundle import read_bundle
+from perception.bundle import SurveyBundle, read_bundle
 from perception.errors import InputError
 from perception.groundtruth import read_depth, read_label, read_poses_csv
 from perception.segmentation.classical import ClassicalParams, working_image
@@ -55,14 +55,15 @@ def bundle_samples(bundles: Sequence[str | Path], params: ClassicalParams | None
     pp = params.proposer
     if not isinstance(pp, RegionProposer):
         raise InputError("train-terrain: training regions come from the classical RegionProposer")
-    sources: list[tuple[Path, CueSource | None]] = []
+    sources: list[tuple[SurveyBundle, CueSource | None]] = []
     for bi, b in enumerate(bundles):
-        sources.append((Path(b), _truth_cues(Path(b), params, seed, bi, depth_noise) if height else None))
+        bundle = read_bundle(b, check_images=False)
+        sources.append((bundle, _truth_cues(bundle, params, seed, bi, depth_noise) if height else None))
     for out in surveys:
-        sources.append(_survey_cues(Path(out), params, min_conf))
+        root, survey_cues = _survey_cues(Path(out), params, min_conf)
+        sources.append((read_bundle(root, check_images=False), survey_cues))
     parts: list[Samples] = []
-    for root, cue_source in sources:
-        bundle = read_bundle(root, check_images=False)
+    for bundle, cue_source in sources:
         gt = bundle.groundtruth
         if gt is None or not (gt / "labels").is_dir():
             raise InputError(f"train-terrain: {bundle.root} has no groundtruth/labels/")
@@ -84,12 +85,12 @@ def bundle_samples(bundles: Sequence[str | Path], params: ClassicalParams | None
     return Samples.concat(parts)
 
 
-def _truth_cues(root: Path, params: ClassicalParams, seed: int, bi: int, noise: DepthNoise | None) -> CueSource:
+def _truth_cues(bundle: SurveyBundle, params: ClassicalParams, seed: int, bi: int,
+                noise: DepthNoise | None) -> CueSource:
     """Cues from the bundle's true depth and poses (``noise`` perturbing the depth)."""
-    bundle = read_bundle(root, check_images=False)
     gt = bundle.groundtruth
     if gt is None or not (gt / "poses.csv").is_file() or not (gt / "depth").is_dir():
-        raise InputError(f"train-terrain: {root} has no groundtruth/depth/ + poses.csv for height cues")
+        raise InputError(f"train-terrain: {bundle.root} has no groundtruth/depth/ + poses.csv for height cues")
     pidx, T = read_poses_csv(gt / "poses.csv")
     poses = dict(zip(pidx.tolist(), T, strict=True))
     positions = {rec.index: pos for pos, rec in enumerate(bundle.frames)}
