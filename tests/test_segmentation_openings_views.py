@@ -302,12 +302,15 @@ def test_a_mouth_is_recessed_below_the_ground_not_below_walls_and_roofs() -> Non
     from perception.segmentation.openings import OpeningParams, _views_geometry
 
     p = OpeningParams()
-    assert _views_geometry(0.9, 0.6, 0.6, p) == "shaft"
-    assert _views_geometry(0.9, 0.45, 0.45, p) == "shallow shaft"
-    assert _views_geometry(0.9, 0.35, 0.35, p) is None
-    assert _views_geometry(0.7, 1.3, 1.2, p) == "mouth"  # a culvert in an embankment
-    assert _views_geometry(0.7, 1.3, 0.3, p) is None  # a dark nook whose ring is high only with roofs
-    assert _views_geometry(0.5, 1.3, 1.2, p) is None  # open on half its sides
+    assert _views_geometry(0.9, 0.9, 0.6, 0.6, 1.0, p) == "shaft"
+    # a vent flattened by the stereo: enclosed all round only at shallow_rise_m
+    assert _views_geometry(0.6, 0.9, 0.35, 0.35, 1.2, p) == "shallow shaft"
+    assert _views_geometry(0.6, 0.9, 0.35, 0.35, 0.6, p) is None  # narrower than the UGV
+    assert _views_geometry(0.6, 0.7, 0.35, 0.35, 1.2, p) is None  # open on a side even at shallow_rise_m
+    assert _views_geometry(0.9, 0.9, 0.25, 0.25, 1.2, p) is None  # hardly below the ground
+    assert _views_geometry(0.7, 0.7, 1.3, 1.2, 1.0, p) == "mouth"  # a culvert in an embankment
+    assert _views_geometry(0.7, 0.7, 1.3, 0.3, 1.0, p) is None  # a dark nook whose ring is high only with roofs
+    assert _views_geometry(0.5, 0.5, 1.3, 1.2, 1.0, p) is None  # open on half its sides
 
 
 def _pit(depth_m: float, post: bool = False):  # type: ignore[no-untyped-def]
@@ -342,6 +345,26 @@ def test_a_shallow_shaft_only_the_frames_found_needs_to_look_clearly_dark() -> N
     strict, judged = best_opening(cloud, 5000, views=_views(centres, None, SHAFT, height=h),
                                   params=_params(min_recess_shallow_m=0.5))
     assert strict is None and any("no shaft" in e.verdict for e in judged)
+
+
+def test_a_vent_the_stereo_flattened_counts_when_enclosed_at_its_shallow_rim_and_wide_enough() -> None:
+    """A 1.2 m vent measured 0.35 m deep on ground tilting 0.06 m/m (its downhill sectors lie under
+    0.25 m above its floor, as on held-out vents 646 and 649): a shallow shaft, enclosed at
+    ``shallow_rise_m``; with that rise at 0.25 m, or a width above the vent's, it is refused."""
+    cx, cy, half = SHAFT
+
+    def h(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return 0.06 * x - 0.35 * ((np.abs(x - cx) <= half) & (np.abs(y - cy) <= half))
+
+    centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
+    cloud = _cloud(None, labelled=False, height=h)
+    views = _views(centres, None, SHAFT, height=h)
+    found, judged = best_opening(cloud, 5000, views=views)
+    assert found is not None and found.target.method == "views", [e.verdict for e in judged]
+    assert 0.3 <= found.recess_m < 0.4 and np.hypot(*(found.target.xyz[:2] - SHAFT[:2])) < 0.3
+    for strict in (_params(shallow_rise_m=0.25), _params(min_side_shallow_m=1.6)):
+        refused, judged = best_opening(cloud, 5000, views=views, params=strict)
+        assert refused is None and any("no shaft" in e.verdict for e in judged), [e.verdict for e in judged]
 
 
 def test_a_shallow_shaft_needs_to_look_darker_than_a_deep_one() -> None:

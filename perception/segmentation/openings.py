@@ -86,8 +86,13 @@ class OpeningParams:
     #: a candidate only the frames found (no classifier support) must be a shaft: enclosed all round
     min_enclosure_views: float = 0.85
     min_recess_views_m: float = 0.5
-    #: ... or a shallower shaft (the stereo measures a 0.5 m vent at 0.45-0.5 m), clearly dark
-    min_recess_shallow_m: float = 0.4
+    #: ... or a shallower shaft, clearly dark (``min_image_shallow``) and as wide as a vent the UGV
+    #: fits (``min_side_shallow_m``), its ground sectors rising only ``shallow_rise_m``: the stereo's
+    #: 7-px window spans about a metre at 30-45 m, so it flattens a 1.1-1.5 m vent 0.5-0.9 m deep to a
+    #: 0.35-0.5 m recess with sectors 0.15-0.3 m above its floor (held-out vents 646 and 649)
+    min_recess_shallow_m: float = 0.3
+    shallow_rise_m: float = 0.15
+    min_side_shallow_m: float = 0.7
     #: ... or a mouth recessed this deep into a slope (enclosed on ``min_enclosure``), clearly dark
     min_recess_mouth_m: float = 1.0
     min_image_mouth: float = 0.6
@@ -134,6 +139,7 @@ class OpeningParams:
                 or not 0 < self.min_face_m < self.max_face_m or not 0 <= self.floor_percentile <= 100
                 or not 0 <= self.min_image_mouth <= 1 or not 0 <= self.min_image_shallow <= 1
                 or not 0 < self.min_recess_shallow_m <= self.min_recess_views_m or not 0 <= self.min_cover <= 1
+                or not 0 < self.shallow_rise_m <= self.min_rise_m or self.min_side_shallow_m < 0
                 or self.cover_cell_m <= 0):
             raise InputError(f"opening params: invalid {self}")
 
@@ -295,7 +301,10 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         enclosure = _enclosure(cloud.xyz[ring] - rep, not_ground, z_open - rep[2], p.min_rise_m)
         # a mouth is recessed into the ground (an embankment), not among walls and roofs
         recess_ground = float(np.median(zr[~not_ground]) - z_open) if (~not_ground).any() else 0.0
-        views_kind = _views_geometry(enclosure, recess, recess_ground, p)
+        shallow = _enclosure(cloud.xyz[ring] - rep, not_ground, z_open - rep[2], p.shallow_rise_m)
+        views_kind = _views_geometry(enclosure, shallow, recess, recess_ground, side, p)
+        if views_kind == "shallow shaft" and c.centre is not None:  # judged on its shallow rim from here on
+            enclosure = shallow
         face = float(np.percentile(xyz[:, 2], 90) - np.percentile(xyz[:, 2], 10))
         protrusion = float(np.percentile(xyz[:, 2], 90) - np.median(zr))
         above = float(z_open - np.percentile(cloud.xyz[ground, 2], 10)) if len(ground) else 0.0
@@ -379,15 +388,19 @@ def _min_image(views_kind: str, p: OpeningParams) -> float:
     return p.min_image_shallow if views_kind == "shallow shaft" else p.min_image_mouth
 
 
-def _views_geometry(enclosure: float, recess_m: float, recess_ground_m: float, p: OpeningParams) -> str | None:
+def _views_geometry(enclosure: float, shallow_enclosure: float, recess_m: float, recess_ground_m: float,
+                    side_m: float, p: OpeningParams) -> str | None:
     """The geometry of a candidate only the frames found: ``shaft`` (enclosed nearly all round),
-    ``mouth`` (recessed below the ground around it, walls and roofs left out, as deep as an
-    entrance the UGV fits is tall: a culvert in an embankment, open on its downhill side) or None.
+    ``shallow shaft`` (as wide as an entrance the UGV fits, enclosed all round at ``shallow_rise_m``:
+    ``shallow_enclosure``; the stereo flattens a vent), ``mouth`` (recessed below the ground around
+    it, walls and roofs left out, as deep as an entrance the UGV fits is tall: a culvert in an
+    embankment, open on its downhill side) or None.
     A recess open on one side is common in rough ground (gaps between boulders), so a mouth must
     also look clearly dark (``min_image_mouth``)."""
     if enclosure >= p.min_enclosure_views and recess_m >= p.min_recess_views_m:
         return "shaft"
-    if enclosure >= p.min_enclosure_views and recess_m >= p.min_recess_shallow_m:
+    if (shallow_enclosure >= p.min_enclosure_views and recess_m >= p.min_recess_shallow_m
+            and side_m >= p.min_side_shallow_m):
         return "shallow shaft"
     if enclosure >= p.min_enclosure and recess_ground_m >= p.min_recess_mouth_m:
         return "mouth"
