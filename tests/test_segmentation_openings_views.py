@@ -367,6 +367,22 @@ def test_a_vent_the_stereo_flattened_counts_when_enclosed_at_its_shallow_rim_and
         assert refused is None and any("no shaft" in e.verdict for e in judged), [e.verdict for e in judged]
 
 
+def test_a_wide_classified_mouth_dark_only_off_its_medoid_is_found_on_the_disks_tiling_it() -> None:
+    """A 2.4 m classifier cluster whose dark part (a culvert's pipe in its bright headwall) lies 0.8 m
+    off its medoid: the medoid's core looks bright in every frame, but a 0.3 m disk tiling the
+    cluster finds the pipe, so the frames agree (held-out culverts 300 and 504 were refused so)."""
+    pit = (1.0, -1.0, 1.2)
+    pipe = (1.8, -1.0, 0.35)
+    centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
+    views = _views(centres, pit, pipe)
+    found, judged = best_opening(_cloud(pit, labelled=True), 5000, views=views)
+    assert found is not None and found.target.method != "views", [e.verdict for e in judged]
+    assert found.frames_dark == found.frames_seen == 3
+    core = [probe(v, found.target.xyz, 0.6) for v in views]
+    assert all(g is not None and g[0] < 0.35 for g in core), core  # the medoid alone looks bright
+    assert np.hypot(*(found.target.xyz[:2] - pit[:2])) < 0.5
+
+
 def test_a_shallow_shaft_needs_to_look_darker_than_a_deep_one() -> None:
     """Dark at image 0.70 (as the dark tip of a water channel was, 0.45 m deep, on a held-out culvert
     layout): refused as a 0.45 m shaft (``min_image_shallow``), credible at the mouth's 0.6 and as a

@@ -16,7 +16,8 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   towards its rim (its matching window straddles it), so the real reconstruction sees a bowl
   whose median lies on its side.  A candidate only the frames found must be a shaft
   (``min_enclosure_views``, ``min_recess_views_m``; down to ``min_recess_shallow_m`` when clearly
-  dark, ``min_image_shallow``: weaker geometry needs stronger appearance) or a mouth recessed
+  dark, ``min_image_shallow``, as wide as the UGV and enclosed at ``shallow_rise_m``: the stereo
+  flattens a vent; weaker geometry needs stronger appearance) or a mouth recessed
   ``min_recess_mouth_m`` (an entrance's height) into a slope, enclosed on ``min_enclosure`` and clearly dark
   (``min_image_mouth``): a recess open on one side is common in rough ground; a shaft's points must
   stay below the ground around it (``max_protrusion_m``: a dark bush encloses its own shadow);
@@ -30,7 +31,9 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   is lowered to the ground and cannot reach a roof; only a mouth's face in a slope may rise above
   the local ground;
 * **the frames' vote** (where geometry allows an entrance): each frame that sees the candidate is
-  probed for darkness below its local background and for a grate's periodic bars; it must be dark
+  probed for darkness below its local background and for a grate's periodic bars (a classifier
+  cluster at its core and on the ``sub_radius_m`` disks tiling it, the darkest counting: a culvert's
+  pipes lie off the medoid of the cluster that spans their headwall); it must be dark
   or barred in at least ``min_consistency`` of them.  One agreeing frame is weak evidence: it
   halves the confidence (below ``min_confidence``: refused) and needs an enclosed void (no face);
 * **where**: a candidate's point is its centre (blobs) or medoid (a classifier cluster), but a mouth
@@ -123,6 +126,9 @@ class OpeningParams:
     min_frames: int = 2
     min_consistency: float = 0.5
     grate_min: float = 0.35
+    #: a classifier cluster is probed on its core and on disks of this radius tiling it: a culvert's
+    #: twin pipes lie off the medoid of the cluster spanning their headwall
+    sub_radius_m: float = 0.3
     #: refuse below this: on the held-out and tuning surveys (seeds 300-305, 400-411, 500-505, 600-605)
     #: every entrance found within 1 m scored >= 0.72, the wrong or far ones 0.52 (and 0.77, refused later)
     min_confidence: float = 0.6
@@ -212,7 +218,8 @@ def _extent_m(xy: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(12 * ev[1])), float(np.sqrt(12 * ev[0]))
 
 
-def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: OpeningParams) -> tuple[int, int, float]:
+def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: OpeningParams,
+          sub: np.ndarray | None = None) -> tuple[int, int, float]:
     """Frames that find the candidate dark or barred, frames that see it, and the image appearance.
     A frame's probe overrules its blob (a blob may lie beside the candidate); a blob counts alone
     where its frame sees the candidate only in part.  (A frame's own depth does not vote: on real
@@ -223,6 +230,8 @@ def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: Openi
         if got is None:
             continue
         contrast, grate = got
+        if sub is not None:
+            contrast = max([contrast, *(g[0] for q in sub if (g := probe(v, q, p.sub_radius_m, p.view)) is not None)])
         seen.add(v.index)
         scores.append(max(float(np.clip(contrast / 0.7, 0, 1)), grate))
         if contrast >= p.view.dark_contrast or grate >= p.grate_min:
@@ -338,7 +347,7 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
             verdict = (f"seen only by the frames, and no shaft ({', '.join(short)}) nor a mouth recessed "
                        f"{p.min_recess_mouth_m:.1f} m into a slope (ground {recess_ground:.2f} m)")
     if views and verdict is None:
-        dark, seen, image = _vote(views, c, rep, p)
+        dark, seen, image = _vote(views, c, rep, p, _sub_disks(xyz, p.sub_radius_m) if c.centre is None else None)
     else:  # rejected on geometry: the frames are not asked; their blobs are reported
         dark = seen = len(c.blob_frames)
         image = float(np.clip(c.blob_contrast / 0.7, 0, 1)) if c.blob_frames else 0.0
@@ -366,6 +375,20 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
     target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
     return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
                            side, dark, seen, image, protrusion)
+
+
+def _sub_disks(xyz: np.ndarray, radius_m: float, most: int = 30) -> np.ndarray:
+    """Centres (M, 3) of disks tiling a classifier cluster's points ``xyz``: the mean point of each
+    occupied cell of edge ``radius_m``, the cells widened to leave at most about ``most``."""
+    edge = radius_m
+    for _ in range(2):
+        _, inv = np.unique(np.floor(xyz[:, :2] / edge).astype(np.int64), axis=0, return_inverse=True)
+        inv = inv.ravel()
+        n = int(inv.max()) + 1
+        if n <= most:
+            break
+        edge *= float(np.sqrt(n / most))
+    return np.stack([np.bincount(inv, xyz[:, k], n) for k in range(3)], axis=1) / np.bincount(inv, None, n)[:, None]
 
 
 def _cover(own_xy: np.ndarray, centre_xy: np.ndarray, radius_m: float, cell_m: float) -> float:
@@ -399,11 +422,11 @@ def _views_geometry(enclosure: float, shallow_enclosure: float, recess_m: float,
     also look clearly dark (``min_image_mouth``)."""
     if enclosure >= p.min_enclosure_views and recess_m >= p.min_recess_views_m:
         return "shaft"
+    if enclosure >= p.min_enclosure and recess_ground_m >= p.min_recess_mouth_m:
+        return "mouth"
     if (shallow_enclosure >= p.min_enclosure_views and recess_m >= p.min_recess_shallow_m
             and side_m >= p.min_side_shallow_m):
         return "shallow shaft"
-    if enclosure >= p.min_enclosure and recess_ground_m >= p.min_recess_mouth_m:
-        return "mouth"
     return None
 
 
