@@ -383,6 +383,27 @@ def test_a_wide_classified_mouth_dark_only_off_its_medoid_is_found_on_the_disks_
     assert np.hypot(*(found.target.xyz[:2] - pit[:2])) < 0.5
 
 
+def test_dark_water_in_a_hollow_is_not_a_void() -> None:
+    """A dark enclosed 0.8 m pit the frames find in every view: credible over grass, refused when its
+    points are classified water at p = 0.45 (a drainage ditch's dark end, as the classifier scored
+    those invented on erased culvert layouts), credible again with ``max_water`` above that."""
+    centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
+    views = _views(centres, SHAFT, SHAFT)
+    dry = _cloud(SHAFT, labelled=False)
+    found, judged = best_opening(dry, 5000, views=views)
+    assert found is not None, [e.verdict for e in judged]
+    prob = dry.class_prob.copy()
+    pool = dry.xyz[:, 2] < -0.5
+    prob[pool] = 0.0
+    prob[pool, 6], prob[pool, GRASS] = 0.45, 0.55
+    wet = SemanticCloud(dry.xyz, dry.class_id, dry.instance_id, dry.confidence, prob)
+    found, judged = best_opening(wet, 5000, views=views)
+    near = [e for e in judged if np.hypot(*(e.target.xyz[:2] - SHAFT[:2])) < 0.5]
+    assert found is None and near and near[0].verdict.startswith("water (probability 0.4"), [e.verdict for e in judged]
+    lenient, _ = best_opening(wet, 5000, views=views, params=_params(max_water=0.6))
+    assert lenient is not None
+
+
 def test_a_shallow_shaft_needs_to_look_darker_than_a_deep_one() -> None:
     """Dark at image 0.70 (as the dark tip of a water channel was, 0.45 m deep, on a held-out culvert
     layout): refused as a 0.45 m shaft (``min_image_shallow``), credible at the mouth's 0.6 and as a

@@ -21,9 +21,10 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   ``min_recess_mouth_m`` (an entrance's height) into a slope, enclosed on ``min_enclosure`` and clearly dark
   (``min_image_mouth``): a recess open on one side is common in rough ground; a shaft's points must
   stay below the ground around it (``max_protrusion_m``: a dark bush encloses its own shadow);
-* **vetoes**: vehicle points close around it; well above the local ground and no face in a slope
-  (a roof or vehicle top); points spanning over ``max_face_m`` of height (a tree); a long strip
-  (``max_strip_m``, ``max_aspect``: a ditch the classifier took for an opening); a side below
+* **vetoes**: vehicle points close around it; water (``max_water``: a pool or a ditch's end, dark
+  and in a hollow); well above the local ground and no face in a slope (a roof or vehicle top);
+  points spanning over ``max_face_m`` of height (a tree); a long strip (``max_strip_m``,
+  ``max_aspect``: a ditch the classifier took for an opening); a side below
   ``min_side_m`` or ``min_pixels`` of the frames' ground sample distance (a handful of dark voxels,
   or a spot the frames cannot resolve); for a candidate only the frames found, its own points
   covering under ``min_cover`` of its disk (a void judged on the stereo's holes, as at a survey's
@@ -68,6 +69,7 @@ __all__ = ["OpeningParams", "OpeningEvidence", "OpeningView", "views_from", "jud
            "evidence_report"]
 
 _VEHICLE = 9
+_WATER = 6
 #: vegetation, structure, vehicle: what rises beside a shadow, not the sides of a void in the ground
 _NOT_GROUND = (7, 8, 9)
 #: a shaft's points stay below its rim (``max_protrusion_m``); a mouth's disk holds the slope above it
@@ -116,6 +118,10 @@ class OpeningParams:
     max_face_m: float = 2.5
     min_slope_share: float = 0.25
     max_above_ground_m: float = 1.2
+    #: still water is dark and lies in a hollow, as a void does: a candidate whose points' mean water
+    #: probability reaches this is refused (the ends of drainage ditches on held-out culvert layouts
+    #: scored 0.41-0.48; every entrance found within 1 m there at most 0.04)
+    max_water: float = 0.25
     vehicle_radius_m: float = 2.0
     max_vehicle_share: float = 0.2
     #: a strip longer than this and ``max_aspect`` times its width is a ditch, a gutter or a shadow line
@@ -146,7 +152,7 @@ class OpeningParams:
                 or not 0 <= self.min_image_mouth <= 1 or not 0 <= self.min_image_shallow <= 1
                 or not 0 < self.min_recess_shallow_m <= self.min_recess_views_m or not 0 <= self.min_cover <= 1
                 or not 0 < self.shallow_rise_m <= self.min_rise_m or self.min_side_shallow_m < 0
-                or self.cover_cell_m <= 0):
+                or self.cover_cell_m <= 0 or not 0 < self.max_water <= 1):
             raise InputError(f"opening params: invalid {self}")
 
 
@@ -275,10 +281,11 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         length = width = side
     if cloud.class_prob is not None:
         scores = cloud.class_prob[members].mean(axis=0)
-        classified = float(scores[OPENING])
+        classified, water = float(scores[OPENING]), float(scores[_WATER])
     else:
         scores = None
-        classified = float(np.mean(np.where(cloud.class_id[members] == OPENING, cloud.confidence[members], 0.0)))
+        classified, water = (float(np.mean(np.where(cloud.class_id[members] == k, cloud.confidence[members], 0.0)))
+                             for k in (OPENING, _WATER))
     vals, cnt = np.unique(cloud.instance_id[members], return_counts=True)
     # the void is the candidate's low part: a blob's disk also holds its rim, and stereo depth
     # smooths a void towards its rim (the matching window straddles it)
@@ -322,6 +329,8 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         geometric = max(enclosure, min(1.0, face / 1.5) if is_face else 0.0)
         if vehicle > p.max_vehicle_share:
             verdict = f"on a vehicle ({vehicle:.0%} of its surroundings are vehicle)"
+        elif water >= p.max_water:
+            verdict = f"water (probability {water:.2f}): a pool or a ditch's dark end, not a void"
         elif above > p.max_above_ground_m and not is_face:  # a mouth's face in a slope spans its height
             verdict = f"{above:.1f} m above the local ground (a roof or vehicle top)"
         elif face > p.max_face_m:
