@@ -4,6 +4,7 @@ from several frames; one frame is weak evidence; real photos with real relief gi
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -381,6 +382,23 @@ def test_a_wide_classified_mouth_dark_only_off_its_medoid_is_found_on_the_disks_
     core = [probe(v, found.target.xyz, 0.6) for v in views]
     assert all(g is not None and g[0] < 0.35 for g in core), core  # the medoid alone looks bright
     assert np.hypot(*(found.target.xyz[:2] - pit[:2])) < 0.5
+
+
+def test_dark_specks_at_a_different_place_in_each_frame_do_not_make_a_wide_cluster_dark() -> None:
+    """The same 2.4 m cluster with a dark speck at another of its tiling disks in each frame (shadow
+    and clutter on a beach's boulders, as the classifier cluster invented on brighton_beach): only
+    the one disk darkest over all frames counts, and it is dark in one frame alone."""
+    pit = (1.0, -1.0, 1.2)
+    centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
+    specks = [(1.8, -1.0, 0.35), (0.2, -1.0, 0.35), (1.0, -1.8, 0.35)]
+    views = [replace(_views([c], pit, s)[0], index=i) for i, (c, s) in enumerate(zip(centres, specks, strict=True))]
+    _, judged = best_opening(_cloud(pit, labelled=True), 5000, views=views)
+    near = [e for e in judged if np.hypot(*(e.target.xyz[:2] - pit[:2])) < 0.8]
+    assert near and all(e.frames_seen == 3 and e.frames_dark <= 1 for e in near), \
+        [(e.frames_dark, e.frames_seen, e.verdict) for e in near]
+    together = _views(centres, pit, specks[0])  # the same speck in every frame
+    found, _ = best_opening(_cloud(pit, labelled=True), 5000, views=together)
+    assert found is not None and found.frames_dark == 3
 
 
 def test_dark_water_in_a_hollow_is_not_a_void() -> None:

@@ -224,26 +224,43 @@ def _extent_m(xy: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(12 * ev[1])), float(np.sqrt(12 * ev[0]))
 
 
+def _darkest_disk(contrast: np.ndarray) -> int | None:
+    """Column of ``contrast`` (frames, disks; NaN where a frame does not see a disk) with the highest
+    median over the frames that see it, or None when no frame sees any."""
+    seen = np.flatnonzero(np.isfinite(contrast).any(axis=0))
+    if not len(seen):
+        return None
+    return int(seen[np.argmax(np.nanmedian(contrast[:, seen], axis=0))])
+
+
 def _vote(views: Sequence[OpeningView], c: _Candidate, xyz: np.ndarray, p: OpeningParams,
           sub: np.ndarray | None = None) -> tuple[int, int, float]:
     """Frames that find the candidate dark or barred, frames that see it, and the image appearance.
     A frame's probe overrules its blob (a blob may lie beside the candidate); a blob counts alone
-    where its frame sees the candidate only in part.  (A frame's own depth does not vote: on real
-    rocky shores recesses are everywhere.)"""
-    seen, dark, scores = set(c.blob_frames), set(c.blob_frames), []
+    where its frame sees the candidate only in part.  With ``sub`` (M, 3), disks tiling the
+    candidate, a frame's contrast is its core's or, if darker, that of the one disk darkest over all
+    frames (one place, dark in each frame: not any dark speck of each).  (A frame's own depth does
+    not vote: on real rocky shores recesses are everywhere.)"""
+    seen, dark = set(c.blob_frames), set(c.blob_frames)
+    disks = sub if sub is not None else np.empty((0, 3))
+    probed: list[tuple[int, float, float, np.ndarray]] = []
     for v in views:
         got = probe(v, xyz, c.radius_m, p.view)
         if got is None:
             continue
-        contrast, grate = got
-        if sub is not None:
-            contrast = max([contrast, *(g[0] for q in sub if (g := probe(v, q, p.sub_radius_m, p.view)) is not None)])
-        seen.add(v.index)
+        on_disks = [probe(v, q, p.sub_radius_m, p.view) for q in disks]
+        probed.append((v.index, *got, np.array([np.nan if g is None else g[0] for g in on_disks])))
+    best = _darkest_disk(np.array([d for *_, d in probed])) if probed and len(disks) else None
+    scores = []
+    for index, contrast, grate, subs in probed:
+        if best is not None and np.isfinite(subs[best]):
+            contrast = max(contrast, float(subs[best]))
+        seen.add(index)
         scores.append(max(float(np.clip(contrast / 0.7, 0, 1)), grate))
         if contrast >= p.view.dark_contrast or grate >= p.grate_min:
-            dark.add(v.index)
+            dark.add(index)
         else:
-            dark.discard(v.index)
+            dark.discard(index)
     image = float(np.median(scores)) if scores else float(np.clip(c.blob_contrast / 0.7, 0, 1))
     return len(dark), len(seen), image
 
