@@ -35,6 +35,8 @@ log = logging.getLogger(__name__)
 #: δ added to J* in the cost caps, (m/s²)²·s, so that a zone reachable for free still gets slack.
 COST_FLOOR = 1e-3
 _FLOOR_ROUNDS = 5
+#: Share of the ascent limit at which a vehicle below the floor of unknown ground climbs out of it.
+CLIMB_OUT_SHARE = 0.8
 
 
 @dataclass(frozen=True)
@@ -138,8 +140,23 @@ class DDTOPlanner:
         return limit, msg
 
     def _floors(self, terrain: TerrainModel, paths: np.ndarray) -> np.ndarray:
-        """Altitude floors (K, N+1) from the terrain under each path's chords (K, N+1, ≥2)."""
-        return np.stack([terrain.knot_floor(p) for p in paths]) + self.cfg.min_clearance_m
+        """Altitude floors (K, N+1) from the terrain under each path's chords (K, N+1, ≥2).
+
+        A vehicle that starts below its own floor (a survey ends a metre off the map, whose unknown
+        ground reads ``unknown_clearance_m`` above the highest known terrain: above the survey's
+        altitude over a yard with a house) cannot be there at once: the floors of unknown ground
+        then rise from its altitude at ``CLIMB_OUT_SHARE`` of the ascent limit, while the floors
+        of measured terrain stay as they are.  Refusing would leave it below them all the same."""
+        floors = np.stack([terrain.knot_floor(p) for p in paths]) + self.cfg.min_clearance_m
+        z0 = paths[:, 0, 2]
+        below = z0 < floors[:, 0]
+        if terrain.known_only is None or not below.any():
+            return floors
+        measured = np.stack([terrain.known_only.knot_floor(p) for p in paths[below]]) + self.cfg.min_clearance_m
+        t = np.arange(paths.shape[1]) * self.cfg.dt_s
+        climb = z0[below, None] + CLIMB_OUT_SHARE * self.limits.max_ascent_m_s * np.maximum(t - self.cfg.dt_s, 0.0)
+        floors[below] = np.maximum(np.minimum(floors[below], climb), measured)
+        return floors
 
     def _straight(self, pos: np.ndarray, hover: np.ndarray) -> np.ndarray:
         """Straight paths (K, N+1, 3) to each hover point (K, 3), timed as the cost will fly them: over

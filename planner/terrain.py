@@ -5,6 +5,8 @@ known``; rows along +y, cols along +x) or a callable ``h(xy (..., 2)) -> (...)``
 Unknown cells and points off the grid read as the highest known terrain plus ``unknown_margin_m``
 (the planner passes ``unknown_clearance_m - min_clearance_m``), so unknown ground — which may hide
 trees or masts — is overflown only at a safe altitude above anything the map has seen.
+A grid's model also carries ``known_only``: the same heights with unknown ground at -inf, so the
+planner can tell a floor the map measured from one it assumes.
 """
 
 from __future__ import annotations
@@ -22,9 +24,12 @@ __all__ = ["TerrainModel", "as_terrain"]
 class TerrainModel:
     """Terrain heights (m, world ENU z) at horizontal points; ``sample_spacing_m`` for path checks."""
 
-    def __init__(self, height_fn: Callable[[np.ndarray], np.ndarray], sample_spacing_m: float) -> None:
+    def __init__(self, height_fn: Callable[[np.ndarray], np.ndarray], sample_spacing_m: float,
+                 known_only: TerrainModel | None = None) -> None:
         self._fn = height_fn
         self.sample_spacing_m = float(sample_spacing_m)
+        #: Measured terrain alone (unknown ground at -inf); None where all of it is known.
+        self.known_only = known_only
 
     def height_at(self, xy: np.ndarray) -> np.ndarray:
         """Terrain height (...) at world points ``xy`` (..., 2)."""
@@ -52,7 +57,10 @@ class TerrainModel:
         return out
 
 
-def _grid_fn(grid: Any, unknown_margin_m: float = 0.0) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
+def _grid_fn(grid: Any, unknown_margin_m: float = 0.0,
+             unknown_m: float | None = None) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
+    """Height lookup of a grid and its sample spacing; unknown cells and points off the grid read
+    ``unknown_m``, by default ``unknown_margin_m`` above the highest known terrain."""
     height = np.asarray(grid.height, dtype=np.float64)
     known = np.asarray(grid.known, dtype=bool) & np.isfinite(height)
     if height.ndim != 2 or known.shape != height.shape:
@@ -62,7 +70,7 @@ def _grid_fn(grid: Any, unknown_margin_m: float = 0.0) -> tuple[Callable[[np.nda
     res, x0, y0 = float(grid.res), float(grid.x0), float(grid.y0)
     if not res > 0:
         raise InputError(f"terrain grid resolution must be positive, got {res}")
-    top = float(height[known].max()) + max(0.0, float(unknown_margin_m))
+    top = float(height[known].max()) + max(0.0, float(unknown_margin_m)) if unknown_m is None else unknown_m
     filled = np.where(known, height, top)
     rows, cols = height.shape
 
@@ -82,7 +90,8 @@ def as_terrain(terrain: Any, sample_spacing_m: float = 0.5, unknown_margin_m: fl
         return terrain
     if all(hasattr(terrain, a) for a in ("x0", "y0", "res", "height", "known")):
         fn, spacing = _grid_fn(terrain, unknown_margin_m)
-        return TerrainModel(fn, spacing)
+        measured, _ = _grid_fn(terrain, unknown_m=-np.inf)
+        return TerrainModel(fn, spacing, known_only=TerrainModel(measured, spacing))
     if callable(terrain):
         return TerrainModel(terrain, sample_spacing_m)
     if isinstance(terrain, (int, float)) and np.isfinite(terrain):

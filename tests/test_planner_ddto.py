@@ -8,7 +8,7 @@ import pytest
 from perception.config import PlannerConfig
 from perception.errors import InputError, PlanInfeasible
 from perception.types import Zone
-from planner.ddto import COST_FLOOR, DDTOPlanner
+from planner.ddto import CLIMB_OUT_SHARE, COST_FLOOR, DDTOPlanner
 from planner.infeasible import LimitInfeasible
 from planner.trajectory_problem import Limits, SolverSettings, TrajectoryProblem
 
@@ -302,3 +302,27 @@ def test_a_stale_warm_start_does_not_cost_a_branch(grid):
                                       _zone(2, [56.0, 4.0, 0.5])], grid)
     plan = planner.plan(START, np.zeros(3), [_zone(0, [40.0, -20.0, 0.0]), _zone(1, [44.0, -22.0, 0.0])], grid)
     assert [z.rank for z in plan.zones] == [0, 1] and not plan.dropped
+
+
+def test_a_survey_ending_off_the_map_below_the_unknown_floor_climbs_out_instead_of_refusing():
+    """A survey at 15 m over a yard with an 8 m house ends 0.5 m past the map's edge at 8 m/s: off
+    the map the floor is the unknown one (8 + unknown_clearance_m = 18 m), above the vehicle, so
+    every plan was infeasible (held-out vent_664, field_686).  Now the unknown floor rises from the
+    vehicle's altitude at CLIMB_OUT_SHARE of the ascent limit, and a measured 14 m mast on the
+    way back keeps its floor (14 m + min_clearance_m)."""
+    h = np.zeros((160, 160))
+    h[100:110, 10:20] = 8.0                       # the house, x, y in [-70, -60) x [20, 30)
+    h[78:82, 148:152] = 14.0                      # the mast, x in [68, 72), y in [-2, 2)
+    grid = SimpleNamespace(x0=-80.0, y0=-80.0, res=1.0, height=h, known=np.ones_like(h, bool))
+    start, vel, zone = np.array([80.5, 0.0, 15.0]), np.array([8.0, 0.0, 0.0]), _zone(0, [40.0, 0.0, 0.0])
+    tr = DDTOPlanner(CFG, k_max=1).plan_single(start, vel, zone, grid).branches[0]
+    check_trajectory(tr, CFG, lambda xy: np.zeros(xy.shape[:-1]), np.r_[start, vel], zone.xyz + [0, 0, CFG.hover_height_m])
+    t, off = tr.t, tr.pos[:, 0] >= 80.0
+    unknown_floor = 8.0 + CFG.unknown_clearance_m
+    climb = np.minimum(unknown_floor, 15.0 + CLIMB_OUT_SHARE * CFG.max_ascent_m_s * np.maximum(t - CFG.dt_s, 0))
+    assert off[1] and np.all(tr.pos[off, 2] >= climb[off] - 1e-4)
+    assert tr.pos[off, 2].max() >= unknown_floor - 1e-4     # it climbs to the unknown floor while off the map
+    from planner.dynamics import sample_zoh
+    _, p, _ = sample_zoh(tr.t, tr.pos, tr.vel, tr.acc, 20)
+    at_mast = (np.abs(p[:, 0] - 70.0) < 2.0) & (np.abs(p[:, 1]) < 2.0)
+    assert at_mast.any() and p[at_mast, 2].min() >= 14.0 + CFG.min_clearance_m - 0.5, p[at_mast, 2].min()
