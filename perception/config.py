@@ -218,7 +218,8 @@ class PlannerConfig(_Section):
     hover_height_m: Pos = Field(5.0, description="hover height above the zone's terrain (m)")
     min_clearance_m: Pos = Field(3.0, description="altitude floor above the terrain under the path (m)")
     unknown_clearance_m: Pos = Field(10.0, description="altitude floor above the highest known terrain "
-                                                       "where the path crosses unknown cells (m)")
+                                                       "where the path crosses unknown cells (m); a vehicle "
+                                                       "starting below it climbs out at 0.8 of the ascent limit")
     time_weight: NonNeg = Field(0.2, description="w_time: cost of each metre still to go per second, against "
                                                  "(m/s²)²·s of effort; 0 = minimum effort, fixed arrival time")
     geofence_radius_m: Pos = Field(300.0, description="horizontal geofence about the origin (m)")

@@ -33,8 +33,9 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   the local ground;
 * **the frames' vote** (where geometry allows an entrance): each frame that sees the candidate is
   probed for darkness below its local background and for a grate's periodic bars (a classifier
-  cluster at its core and on the ``sub_radius_m`` disks tiling it, the darkest counting: a culvert's
-  pipes lie off the medoid of the cluster that spans their headwall); it must be dark
+  cluster at its core and on the ``sub_radius_m`` disks tiling it: the one disk darkest by median
+  over the frames counts, as a culvert's pipes lie off the medoid of the cluster that spans their
+  headwall, but not a different dark speck in each frame); it must be dark
   or barred in at least ``min_consistency`` of them.  One agreeing frame is weak evidence: it
   halves the confidence (below ``min_confidence``: refused) and needs an enclosed void (no face);
 * **where**: a candidate's point is its centre (blobs) or medoid (a classifier cluster), but a mouth
@@ -133,7 +134,9 @@ class OpeningParams:
     min_consistency: float = 0.5
     grate_min: float = 0.35
     #: a classifier cluster is probed on its core and on disks of this radius tiling it: a culvert's
-    #: twin pipes lie off the medoid of the cluster spanning their headwall
+    #: twin pipes lie off the medoid of the cluster spanning their headwall (the disk darkest by
+    #: median over the frames counts; each frame's darkest made a 3 m cluster on brighton_beach's
+    #: boulders dark in 3 of 3 frames, 1 of 3 at its core)
     sub_radius_m: float = 0.3
     #: refuse below this: on the held-out and tuning surveys (seeds 300-305, 400-411, 500-505, 600-605)
     #: every entrance found within 1 m scored >= 0.72, the wrong or far ones 0.52 (and 0.77, refused later)
