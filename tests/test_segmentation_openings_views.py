@@ -27,11 +27,12 @@ def _height(x: np.ndarray, y: np.ndarray, shaft: tuple[float, float, float] | No
 
 
 def _views(centres: list[tuple[float, float]], shaft: tuple[float, float, float] | None,
-           dark: tuple[float, float, float] | None, alt: float = 30.0, bars: bool = False,
+           dark: tuple[float, float, float] | list[tuple[float, float, float]] | None, alt: float = 30.0,
+           bars: bool = False,
            height=None, dark_grey: float = 25.0):  # type: ignore[no-untyped-def]
     """Nadir frames over textured grass at ``alt`` m (GSD alt / 200 m), flat or of ``height(x, y)``:
-    ``shaft`` (x, y, half) is 0.8 m deep; ``dark`` (x, y, half) is painted ``dark_grey`` (or with
-    bright bars when ``bars``)."""
+    ``shaft`` (x, y, half) is 0.8 m deep; ``dark`` (x, y, half), or a list of them, is painted
+    ``dark_grey`` (or with bright bars when ``bars``)."""
     rng = np.random.default_rng(5)
     K = np.array([[F_PX, 0, (W - 1) / 2], [0, F_PX, (H - 1) / 2], [0, 0, 1]])
     u, v = np.meshgrid(np.arange(W), np.arange(H))
@@ -44,10 +45,10 @@ def _views(centres: list[tuple[float, float]], shaft: tuple[float, float, float]
         y = cy - (v - K[1, 2]) / F_PX * alt
         depths.append((alt - (_height(x, y, shaft) if height is None else height(x, y))).astype(np.float32))
         img = np.clip(rng.normal(120, 12, (H, W, 3)), 0, 255)
-        if dark is not None:
-            m = (np.abs(x - dark[0]) <= dark[2]) & (np.abs(y - dark[1]) <= dark[2])
+        for d in ([] if dark is None else dark if isinstance(dark, list) else [dark]):
+            m = (np.abs(x - d[0]) <= d[2]) & (np.abs(y - d[1]) <= d[2])
             if bars:
-                img[m] = np.where((np.floor((x[m] - dark[0]) / 0.3) % 2 == 0)[:, None], 230.0, 60.0)
+                img[m] = np.where((np.floor((x[m] - d[0]) / 0.3) % 2 == 0)[:, None], 230.0, 60.0)
             else:
                 img[m] = dark_grey
         frames.append(Frame(i, 0.5 * i, img.astype(np.uint8)))
@@ -399,6 +400,35 @@ def test_dark_specks_at_a_different_place_in_each_frame_do_not_make_a_wide_clust
     together = _views(centres, pit, specks[0])  # the same speck in every frame
     found, _ = best_opening(_cloud(pit, labelled=True), 5000, views=together)
     assert found is not None and found.frames_dark == 3
+
+
+def test_a_credible_classifier_cluster_beside_a_darker_blob_places_the_opening() -> None:
+    """A labelled 1.2 m pit the frames find dark in 2 of 3 frames and, 1.6 m off, an unlabelled dark
+    pit in all 3 (the wet shadow before a culvert's mouth, as on culverts 663 and 681): the blob is
+    the more confident, but both are one opening and the classifier's cluster places it; with
+    ``same_opening_m`` 1 m they are two and the blob wins."""
+    cls_pit, blob_pit = (1.0, -1.0, 0.6), (2.6, -1.0, 0.5)
+
+    def h(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return _height(x, y, cls_pit) + _height(x, y, blob_pit)
+
+    centres = [(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)]
+    views = [replace(_views([c], None, darks, height=h)[0], index=i) for i, (c, darks) in
+             enumerate(zip(centres, ([cls_pit, blob_pit], [cls_pit, blob_pit], [blob_pit]), strict=True))]
+    cloud = _cloud(None, labelled=False, height=h)
+    cls = cloud.class_id.copy()
+    cls[(cloud.xyz[:, 2] < -0.5) & (np.abs(cloud.xyz[:, 0] - cls_pit[0]) <= cls_pit[2])] = OPENING
+    prob = np.zeros_like(cloud.class_prob)
+    prob[np.arange(len(cls)), cls] = 1.0
+    prob[cls == OPENING, OPENING] = 0.8
+    cloud = SemanticCloud(cloud.xyz, cls, cloud.instance_id, cloud.confidence, prob)
+    found, judged = best_opening(cloud, 5000, views=views)
+    credible = {e.target.method: e for e in judged if e.credible}
+    assert set(credible) == {"medoid", "views"}, [(e.target.method, e.verdict) for e in judged]
+    assert credible["views"].confidence > credible["medoid"].confidence
+    assert found is credible["medoid"] and np.hypot(*(found.target.xyz[:2] - cls_pit[:2])) < 0.3
+    apart, _ = best_opening(cloud, 5000, params=_params(same_opening_m=1.0), views=views)
+    assert apart is not None and apart.target.method == "views"
 
 
 def test_dark_water_in_a_hollow_is_not_a_void() -> None:

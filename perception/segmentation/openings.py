@@ -40,7 +40,8 @@ find at one place, even where the classifier saw no opening.  Each is judged on 
   halves the confidence (below ``min_confidence``: refused) and needs an enclosed void (no face);
 * **where**: a candidate's point is its centre (blobs) or medoid (a classifier cluster), but a mouth
   only the frames found is reported at its face, the dark blob's rim on its open side: seen from
-  above, the dark part is the inside of the pipe behind the face.
+  above, the dark part is the inside of the pipe behind the face; and a credible classifier cluster
+  within ``same_opening_m`` of the most confident blob is the same opening, better placed.
 
 Appearance = 1 - (1 - classifier) (1 - image) (either may carry it, both raise it); confidence =
 appearance x (0.5 + 0.5 x geometric score) x consistency (agreeing / seeing frames, halved for one
@@ -138,6 +139,10 @@ class OpeningParams:
     #: median over the frames counts; each frame's darkest made a 3 m cluster on brighton_beach's
     #: boulders dark in 3 of 3 frames, 1 of 3 at its core)
     sub_radius_m: float = 0.3
+    #: credible candidates this close are one opening: the classifier's cluster, which the frames
+    #: confirm too, places it better than a dark blob only the frames found (the blob centres on the
+    #: darkest part: the pipe's inside, the wet shadow before its mouth)
+    same_opening_m: float = 2.0
     #: refuse below this: on the held-out and tuning surveys (seeds 300-305, 400-411, 500-505, 600-605)
     #: every entrance found within 1 m scored >= 0.72, the wrong or far ones 0.52 (and 0.77, refused later)
     min_confidence: float = 0.6
@@ -155,7 +160,7 @@ class OpeningParams:
                 or not 0 <= self.min_image_mouth <= 1 or not 0 <= self.min_image_shallow <= 1
                 or not 0 < self.min_recess_shallow_m <= self.min_recess_views_m or not 0 <= self.min_cover <= 1
                 or not 0 < self.shallow_rise_m <= self.min_rise_m or self.min_side_shallow_m < 0
-                or self.cover_cell_m <= 0 or not 0 < self.max_water <= 1):
+                or self.cover_cell_m <= 0 or not 0 < self.max_water <= 1 or self.same_opening_m < 0):
             raise InputError(f"opening params: invalid {self}")
 
 
@@ -578,9 +583,18 @@ def judge_openings(cloud: SemanticCloud, max_points: int, params: OpeningParams 
 
 def best_opening(cloud: SemanticCloud, max_points: int, params: OpeningParams | None = None,
                  views: Sequence[OpeningView] | None = None) -> tuple[OpeningEvidence | None, list[OpeningEvidence]]:
-    """The most confident credible opening (None when there is none) and every candidate judged."""
+    """The most confident credible opening (None when there is none) and every candidate judged; a
+    blob only the frames found gives way to a credible classifier cluster within ``same_opening_m``
+    (the same opening, better placed)."""
     judged = judge_openings(cloud, max_points, params, views)
-    return (judged[0] if judged and judged[0].credible else None), judged
+    if not judged or not judged[0].credible:
+        return None, judged
+    best, p = judged[0], params or OpeningParams()
+    if best.target.method == "views":
+        same = [e for e in judged if e.credible and e.target.method != "views"
+                and np.hypot(*(e.target.xyz[:2] - best.target.xyz[:2])) <= p.same_opening_m]
+        best = same[0] if same else best
+    return best, judged
 
 
 def evidence_report(e: OpeningEvidence) -> dict:
