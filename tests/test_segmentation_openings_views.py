@@ -12,6 +12,7 @@ import pytest
 
 from perception.segmentation.opening_views import ViewParams, probe, view_blobs, views_from
 from perception.segmentation.openings import best_opening, evidence_report
+from perception.segmentation.targets import representative_point
 from perception.types import Frame, Reconstruction, SemanticCloud
 
 GRASS, OPENING = 3, 10
@@ -429,6 +430,33 @@ def test_a_credible_classifier_cluster_beside_a_darker_blob_places_the_opening()
     assert found is credible["medoid"] and np.hypot(*(found.target.xyz[:2] - cls_pit[:2])) < 0.3
     apart, _ = best_opening(cloud, 5000, params=_params(same_opening_m=1.0), views=views)
     assert apart is not None and apart.target.method == "views"
+
+
+def test_a_classifier_cluster_spanning_a_vent_and_its_rim_is_placed_on_the_vents_floor() -> None:
+    """The classifier labels a 1.2 m vent (a bowl, as the stereo smooths it) and a 1.5 m strip of
+    flat ground along one side of it (its collar): the cluster's medoid leaves the void, its
+    floor's median does not (held-out vent_631: 1.17 m off, its floor's median 0.25 m)."""
+    cx, cy, half = SHAFT
+
+    def bowl(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        r = np.maximum(np.abs(x - cx), np.abs(y - cy))
+        return -0.8 * np.clip((half - r) / 0.3, 0.0, 1.0)
+
+    cloud = _cloud(None, labelled=False, height=bowl)
+    x, y = cloud.xyz[:, 0], cloud.xyz[:, 1]
+    labelled = (np.maximum(np.abs(x - cx), np.abs(y - cy)) <= half) | (
+        (x > cx + half) & (x <= cx + half + 1.5) & (np.abs(y - cy) <= half))
+    cls = np.where(labelled, OPENING, cloud.class_id).astype(np.uint8)
+    prob = np.zeros_like(cloud.class_prob)
+    prob[np.arange(len(cls)), cls] = 1.0
+    prob[labelled, OPENING] = 0.8
+    cloud = SemanticCloud(cloud.xyz, cls, cloud.instance_id, cloud.confidence, prob)
+    found, judged = best_opening(cloud, 5000, views=_views([(0.0, 0.0), (2.0, 0.0), (4.0, 0.0)], None, SHAFT,
+                                                           height=bowl))
+    assert found is not None and found.target.method == "medoid", [e.verdict for e in judged]
+    medoid = representative_point(cloud.xyz[labelled], 5000)[0]
+    assert medoid[0] > cx + half, medoid
+    assert np.hypot(*(found.target.xyz[:2] - SHAFT[:2])) < 0.2, found.target.xyz
 
 
 def test_dark_water_in_a_hollow_is_not_a_void() -> None:

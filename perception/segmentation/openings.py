@@ -406,6 +406,10 @@ def _judge(cloud: SemanticCloud, c: _Candidate, index: _Index, max_points: int, 
         verdict = "credible"
     if views_kind == "mouth" and c.centre is not None:
         rep = _on_face(cloud, index, rep, c.radius_m, cloud.xyz[ring] - rep, not_ground, z_open - rep[2], p.min_rise_m)
+    elif c.centre is None and enclosure >= p.min_enclosure_views:
+        # a shaft is where its floor is: a cluster that also spans a vent's rim or the ground beside
+        # it has its medoid off the void (held-out vent_631: 1.17 m; its floor's median 0.25 m)
+        rep = np.array([*np.median(xyz[xyz[:, 2] <= z_open, :2], axis=0), rep[2]])
     target = Target(OPENING, int(vals[np.argmax(cnt)]), rep, appearance, method, len(members), scores)
     return OpeningEvidence(target, appearance, recess, relief, enclosure, face, above, vehicle, conf, verdict,
                            side, dark, seen, image, protrusion)
