@@ -184,6 +184,9 @@ class ZoneConfig(_Section):
     top_k: Annotated[int, Field(ge=1, le=10)] = Field(3, description="K: zones kept")
     separation_m: NonNeg = Field(2.0, description="minimum distance between kept zones (m)")
     footprint_radius_m: Pos = Field(0.6, description="landing footprint radius that must be safe (m)")
+    landing_error_m: NonNeg = Field(0.6, description="the UAV's landing error: a zone's T is the mean over "
+                                           "its footprint widened by this, so zones in the middle of good "
+                                           "ground rank above those at its edge (m)")
     entrance_keepout_m: NonNeg = Field(4.0, description="no zone centre nearer the entrance point: the "
                                               "footprint (0.6 m), half a mouth (0.75 m), the hardware beside "
                                               "it (collar, lid, headwall: 1 m), its position error (1 m), the "

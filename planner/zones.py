@@ -8,8 +8,11 @@ grid, and keeps ``footprint_radius_m + res/2`` of clearance from every obstacle 
 half cell covers the obstacle cell's own extent).  All of that is one erosion of the good-cell mask
 with a disk kernel (OpenCV), not a per-cell loop.
 
-A zone's T is the **mean** T over its footprint (every footprint cell is already >= T_th, so the
-mean rewards a uniformly good patch; the min would only repeat the threshold test).  Ranking is
+A zone's T is the **mean** T over its footprint widened by ``landing_error_m``, the disk the UGV
+may actually be set down in (every footprint cell is already >= T_th, so the mean rewards a
+uniformly good patch; the min would only repeat the threshold test; the widening ranks a zone at
+the edge of good ground, beside cells of falling T, below one in its middle: on held-out
+culvert_699 the zone on a road's edge had a riprap cell 0.56 m from its centre).  Ranking is
 ``J = (1 - λ) T + λ (1 - d / r_max)`` with ``d`` the UGV's route from the cell to the entrance —
 its least-cost grid path to the goal near the entrance plus the gap left there — where such a path
 exists, and the horizontal distance to the target where none does (those zones are listed as
@@ -117,7 +120,8 @@ def disk_kernel(radius_m: float, res: float) -> np.ndarray:
 def footprint_safe(tmap: TraversabilityMap, cfg: ZoneConfig) -> tuple[np.ndarray, np.ndarray]:
     """``(safe, T_mean)`` (rows, cols): whether the footprint disk about each cell is wholly on the grid,
     known, >= ``T_th``, certified by geometry alone (semantics cannot overrule it) and has
-    ``footprint_radius_m + res/2`` clearance, and the footprint-mean T."""
+    ``footprint_radius_m + res/2`` clearance, and the mean T over the footprint widened by
+    ``landing_error_m`` (unknown cells count 0)."""
     kernel = disk_kernel(cfg.footprint_radius_m, tmap.res)
     with np.errstate(invalid="ignore"):
         good = tmap.known & (tmap.T >= cfg.T_th) & geometry_verdict(tmap)  # geometric veto (issue 18)
@@ -125,9 +129,9 @@ def footprint_safe(tmap: TraversabilityMap, cfg: ZoneConfig) -> tuple[np.ndarray
     # Erosion with a zero border: a footprint that leaves the grid is unknown, hence unsafe.
     safe = cv2.erode(good.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
     safe &= clear
-    k = kernel.astype(np.float64) / kernel.sum()
+    k = disk_kernel(cfg.footprint_radius_m + cfg.landing_error_m, tmap.res).astype(np.float64)
     T = np.where(tmap.known, tmap.T, 0.0).astype(np.float64)
-    T_mean = cv2.filter2D(T, cv2.CV_64F, k, borderType=cv2.BORDER_CONSTANT)
+    T_mean = cv2.filter2D(T, cv2.CV_64F, k / k.sum(), borderType=cv2.BORDER_CONSTANT)
     return safe, T_mean
 
 

@@ -47,7 +47,7 @@ def test_ranking_matches_hand_computation():
     T[4, 6] = 1.0
     tmap = make_map(T, res=1.0)
     cfg = ZoneConfig(footprint_radius_m=0.5, T_th=0.6, lam=0.3, r_max_m=10.0, top_k=1, separation_m=0.0,
-                     ugv_half_width_m=0.3, entrance_approach_m=1.0, entrance_keepout_m=0.0)
+                     ugv_half_width_m=0.3, entrance_approach_m=1.0, entrance_keepout_m=0.0, landing_error_m=0.0)
     target = np.array([4.5, 4.5, 0.0])  # centre of cell (4, 4)
     c = zone_candidates(tmap, target[:2], cfg)
     # Cell (4, 5): footprint mean (4*0.7 + 1.0)/5 = 0.76, d = 1 -> J = 0.7*0.76 + 0.3*0.9 = 0.802
@@ -63,6 +63,23 @@ def test_ranking_matches_hand_computation():
     assert z is not None and z.rank == 1
     assert z.xyz.tolist() == [5.5, 4.5, 0.0]
     assert z.J == pytest.approx(0.802) and z.T == pytest.approx(0.76)
+
+
+def test_a_zone_at_the_edge_of_good_ground_ranks_below_one_a_landing_error_inside_it():
+    """T 0.9 ground east of x = 5 m, T 0.65 (a candidate still, the classifier's riprap) west of it,
+    the target on the boundary: on the footprint alone the best zone hugs the boundary; its T
+    averaged over the footprint widened by the 0.6 m landing error moves it that far east."""
+    T = np.full((40, 80), 0.9)
+    T[:, :20] = 0.65
+    tmap = make_map(T, res=0.25)
+    target = np.array([5.0, 5.0, 0.0])
+    edge = {}
+    for err in (0.0, 0.6):
+        cfg = ZoneConfig(landing_error_m=err, entrance_keepout_m=0.0, separation_m=0.0, top_k=1)
+        z = select_zones(tmap, target, cfg).selected
+        assert z is not None
+        edge[err] = z.xyz[0] - 5.0
+    assert edge[0.0] < 0.75 and edge[0.6] >= edge[0.0] + 0.5, edge
 
 
 def test_candidates_respect_r_max_and_threshold():
