@@ -107,6 +107,7 @@ class DDTOPlanner:
         self.multi = self.single if k_max == 1 else TrajectoryProblem(k_max, cfg.N, cfg.dt_s, self.settings)
         self._diag: TrajectoryProblem | None = None
         self._w = cfg.time_weight  # w_time of the plan being solved
+        self._transit_first = False  # floors from _transit_then_vertical instead of a straight line
 
     # -- helpers --------------------------------------------------------------------------
     def _targets(self, pos: np.ndarray, vel: np.ndarray, zones: list[Zone], terrain: TerrainModel,
@@ -163,6 +164,8 @@ class DDTOPlanner:
         the whole horizon for minimum effort, else at half the speed limits, then holding (so the
         first altitude floors sit at the knots where the solve will actually be)."""
         N, dt = self.cfg.N, self.cfg.dt_s
+        if self._transit_first:
+            return self._transit_then_vertical(pos, hover)
         s = np.linspace(0.0, 1.0, N + 1)[None, :]
         if self._w > 0:
             d = hover - pos[None, :]
@@ -171,6 +174,27 @@ class DDTOPlanner:
             t_arr = np.clip(2.0 * t_arr + 2.0 * dt, dt, N * dt)
             s = np.clip(np.arange(N + 1)[None, :] * dt / t_arr[:, None], 0.0, 1.0)
         return pos[None, None, :] + s[..., None] * (hover[:, None, :] - pos[None, None, :])
+
+    def _transit_then_vertical(self, pos: np.ndarray, hover: np.ndarray) -> np.ndarray:
+        """Reference paths (K, N+1, 3) that cross at the higher of the two altitudes and change height
+        over the lower end, each leg at half its speed limit (both shortened to fit the horizon):
+        across, then down to a hover point below; up, then across to one above."""
+        N, dt = self.cfg.N, self.cfg.dt_s
+        d = hover - pos[None, :]
+        t_h = np.hypot(d[:, 0], d[:, 1]) / (0.5 * self.limits.max_speed_h_m_s)
+        t_v = np.abs(d[:, 2]) / (0.5 * np.where(d[:, 2] < 0, self.limits.max_descent_m_s, self.limits.max_ascent_m_s))
+        fit = np.minimum(1.0, N * dt / np.maximum(t_h + t_v, 1e-9))
+        t_h, t_v = t_h * fit, t_v * fit
+        t = np.arange(N + 1)[None, :] * dt
+        first_h = d[:, 2] < 0
+        h_start = np.where(first_h, 0.0, t_v)[:, None]
+        v_start = np.where(first_h, t_h, 0.0)[:, None]
+        sh = np.clip((t - h_start) / np.maximum(t_h, 1e-9)[:, None], 0.0, 1.0)
+        sv = np.clip((t - v_start) / np.maximum(t_v, 1e-9)[:, None], 0.0, 1.0)
+        out = np.empty((len(hover), N + 1, 3))
+        out[..., :2] = pos[None, None, :2] + sh[..., None] * d[:, None, :2]
+        out[..., 2] = pos[2] + sv * d[:, None, 2]
+        return out
 
     def _solve(self, prob: TrajectoryProblem, x0: np.ndarray, hover: np.ndarray, floors: np.ndarray,
                terrain: TerrainModel, active: np.ndarray, stats: list[SolveStats],
@@ -243,6 +267,22 @@ class DDTOPlanner:
 
     def _plan(self, zones: list[Zone], pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray, terrain: Any,
               k: int) -> DDTOPlan:
+        """:meth:`_plan_timed` on the floors under straight paths; if no zone is left, on the floors
+        under a transit at altitude, then a vertical leg (:meth:`_transit_then_vertical`): a straight
+        descent that crosses unknown cells (a vent's shaft, a wall) seconds before the hover point
+        pins a floor there the vehicle cannot descend from in time (held-out vent_802)."""
+        try:
+            return self._plan_timed(zones, pos_enu_m, vel_enu_m_s, terrain, k)
+        except LimitInfeasible as exc:
+            log.info("plan on straight-path floors failed (%s); floors of a transit, then a vertical leg", exc)
+        self._transit_first = True
+        try:
+            return self._plan_timed(zones, pos_enu_m, vel_enu_m_s, terrain, k)
+        finally:
+            self._transit_first = False
+
+    def _plan_timed(self, zones: list[Zone], pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray, terrain: Any,
+                    k: int) -> DDTOPlan:
         """Time plus effort first; if that fails, minimum effort over the fixed horizon.
 
         The altitude floors are per knot (raised from the terrain under the last solved path), so a

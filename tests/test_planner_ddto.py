@@ -326,3 +326,27 @@ def test_a_survey_ending_off_the_map_below_the_unknown_floor_climbs_out_instead_
     _, p, _ = sample_zoh(tr.t, tr.pos, tr.vel, tr.acc, 20)
     at_mast = (np.abs(p[:, 0] - 70.0) < 2.0) & (np.abs(p[:, 1]) < 2.0)
     assert at_mast.any() and p[at_mast, 2].min() >= 14.0 + CFG.min_clearance_m - 0.5, p[at_mast, 2].min()
+
+
+def test_unknown_cells_just_before_the_hover_point_are_crossed_at_altitude_then_descended():
+    """A survey at 24.5 m ends 40 m from the zone, flying away at 9 m/s; the straight descent crosses
+    an unmapped 3 m patch (a vent's shaft) 2-5 m before the zone, whose floor (8 m house +
+    unknown_clearance_m = 18 m) it would have to leave 15 m in a few seconds: infeasible on the
+    straight path's floors (held-out vent_802).  On the floors of a transit at altitude, then a
+    vertical leg, it plans, and crosses the patch above its floor."""
+    h = np.zeros((160, 160))
+    h[100:110, 10:20] = 8.0                       # the house, x, y in [-70, -60) x [20, 30)
+    known = np.ones_like(h, bool)
+    known[78:82, 112:115] = False                 # the patch, x in [32, 35), y in [-2, 2)
+    grid = SimpleNamespace(x0=-80.0, y0=-80.0, res=1.0, height=h, known=known)
+    start, vel, zone = np.array([70.0, 0.0, 24.5]), np.array([9.0, 0.0, 0.0]), _zone(0, [30.0, 0.0, 0.0])
+    planner = DDTOPlanner(CFG, k_max=1)
+    tr = planner.plan_single(start, vel, zone, grid).branches[0]
+    check_trajectory(tr, CFG, lambda xy: np.zeros(xy.shape[:-1]), np.r_[start, vel], zone.xyz + [0, 0, CFG.hover_height_m])
+    from planner.dynamics import sample_zoh
+    _, p, _ = sample_zoh(tr.t, tr.pos, tr.vel, tr.acc, 20)
+    over = (p[:, 0] >= 32.0) & (p[:, 0] < 35.0) & (np.abs(p[:, 1]) < 2.0)
+    assert over.any() and p[over, 2].min() >= 8.0 + CFG.unknown_clearance_m - 0.5, p[over, 2].min()
+    planner._transit_first = False
+    with pytest.raises(LimitInfeasible):
+        planner._plan_timed([zone], start, vel, grid, k=1)
