@@ -12,8 +12,8 @@ A zone's T is the **mean** T over its footprint widened by ``landing_error_m``, 
 may actually be set down in (every footprint cell is already >= T_th, so the mean rewards a
 uniformly good patch; the min would only repeat the threshold test; the widening ranks a zone at
 the edge of good ground, beside cells of falling T, below one in its middle: on held-out
-culvert_699 the zone on a road's edge had a riprap cell 0.56 m from its centre).  Ranking is
-``J = (1 - λ) T + λ (1 - d / r_max)`` with ``d`` the UGV's route from the cell to the entrance —
+culvert_699 the zone on a road's edge had a gravel cell, impassable in truth, 0.56 m from its
+centre).  Ranking is ``J = (1 - λ) T + λ (1 - d / r_max)`` with ``d`` the UGV's route from the cell to the entrance —
 its least-cost grid path to the goal near the entrance plus the gap left there — where such a path
 exists, and the horizontal distance to the target where none does (those zones are listed as
 unreachable, never selected).  Zones are picked greedily in J order (ties: nearer the target, then lower row, then
