@@ -10,6 +10,8 @@
   of its (cell, frame) observations carry the cell's most frequent predicted id; the metric is
   the share of regions (seen in >= 2 frames) that do.
 * ``keyframe_ratio``: keyframes / frames.
+* :func:`oracle_instance_classes` (a diagnostic, not a key): every predicted instance given its
+  majority true class — the mIoU a perfect classifier would reach on the same partition.
 * ``entrance_error_m``: distance from the predicted entrance to ``scene.json``'s entrance.
 """
 
@@ -24,6 +26,7 @@ __all__ = [
     "SEGMENTATION_KEYS",
     "per_class_iou",
     "mean_iou",
+    "oracle_instance_classes",
     "region_ids",
     "id_consistency",
     "keyframe_ratio",
@@ -53,6 +56,28 @@ def mean_iou(pred: np.ndarray, truth: np.ndarray) -> float | None:
     """Mean of :func:`per_class_iou` (None when the truth holds no labelled pixel)."""
     iou = per_class_iou(pred, truth)
     return float(np.mean(list(iou.values()))) if iou else None
+
+
+def oracle_instance_classes(instances: np.ndarray, truth: np.ndarray, n_classes: int = 11) -> np.ndarray:
+    """Class stack (shape of ``truth``) giving each instance id of ``instances`` (>= 0; < 0 none)
+    its commonest true class over all frames (unknown truth ignored; 0 where it has none).
+
+    Scored with :func:`mean_iou`, it bounds what any classifier can reach on that partition: an
+    instance spanning two classes is wrong on one of them whatever it is called.
+    """
+    inst, truth = np.asarray(instances), np.asarray(truth)
+    if inst.shape != truth.shape:
+        raise InputError(f"oracle_instance_classes: instances {inst.shape} vs truth {truth.shape}")
+    out = np.zeros(truth.shape, np.uint8)
+    own = inst >= 0
+    if not own.any():
+        return out
+    ids, inv = np.unique(inst[own], return_inverse=True)
+    t = truth[own].astype(np.int64)
+    votes = np.bincount(inv * n_classes + t, minlength=len(ids) * n_classes).reshape(len(ids), n_classes)
+    votes[:, 0] = 0
+    out[own] = np.where(votes.max(1) > 0, votes.argmax(1), 0)[inv]
+    return out
 
 
 def region_ids(truth_labels: np.ndarray, depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray,

@@ -11,6 +11,7 @@ from perception.eval_segmentation import (
     id_consistency,
     keyframe_ratio,
     mean_iou,
+    oracle_instance_classes,
     per_class_iou,
     region_ids,
 )
@@ -25,6 +26,18 @@ def test_iou_counts_and_ignores_unknown_truth() -> None:
     assert mean_iou(pred, np.zeros_like(truth)) is None
     with pytest.raises(InputError, match="prediction"):
         per_class_iou(pred[:1], truth)
+
+
+def test_oracle_instance_classes_bound_a_classifier_by_the_partition() -> None:
+    # two frames; instance 0 spans grass (3 px) and soil (1 px), instance 1 is paved, -1 is no instance
+    truth = np.array([[[3, 3, 2, 1]], [[3, 0, 1, 1]]])
+    inst = np.array([[[0, 0, 0, 1]], [[0, 0, 1, -1]]])
+    got = oracle_instance_classes(inst, truth)
+    assert got.tolist() == [[[3, 3, 3, 1]], [[3, 3, 1, 0]]]
+    # the soil pixel inside the grass instance is lost whatever the classifier says
+    assert mean_iou(got, truth) == pytest.approx((3 / 4 + 0.0 + 2 / 3) / 3)
+    with pytest.raises(InputError):
+        oracle_instance_classes(inst[:1], truth)
 
 
 def test_id_consistency_stable_vs_switching() -> None:

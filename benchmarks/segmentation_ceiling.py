@@ -1,0 +1,76 @@
+"""How much of a survey's mIoU the terrain classifier loses, and how much its instance partition caps.
+
+For each survey of a ``zones_heldout_eval.py --work W`` folder (``W/NAME-found-out`` beside the
+bundle ``W/NAME``) it prints the survey's mIoU, the mIoU of the same instances each given its
+commonest true class (:func:`perception.eval_segmentation.oracle_instance_classes`: what a
+perfect classifier would reach on that partition), and the pooled per-class confusion of the
+survey's classes — where the gap between the two lies::
+
+    python benchmarks/segmentation_ceiling.py W [W2 ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from perception.eval_segmentation import mean_iou, oracle_instance_classes
+from perception.groundtruth import read_label
+from perception.resample import resize_nearest
+from perception.segmentation.result import N_CLASSES
+from perception.types import TERRAIN_CLASSES
+
+
+def survey_maps(out: Path, bundle: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(classes, instances, true labels), each (N, H, W), of the frames with a label image."""
+    seg = out / "segmentation.npz"
+    if not seg.is_file():
+        return None
+    with np.load(seg) as s:
+        idx, classes, instances = s["frame_indices"], s["class_maps"], s["instance_maps"]
+    have = [k for k, i in enumerate(idx) if (bundle / "groundtruth" / "labels" / f"{int(i):06d}.png").is_file()]
+    if not have:
+        return None
+    labels = np.stack([read_label(bundle / "groundtruth" / "labels" / f"{int(idx[k]):06d}.png") for k in have])
+    classes, instances = classes[have], instances[have]
+    if classes.shape[1:] != labels.shape[1:]:
+        classes, instances = (resize_nearest(m, *labels.shape[1:]) for m in (classes, instances))
+    return classes, instances, labels
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("work", type=Path, nargs="+", help="zones_heldout_eval.py --work folders")
+    args = ap.parse_args()
+    conf = np.zeros((N_CLASSES, N_CLASSES), np.int64)
+    rows = []
+    for out in sorted(o for w in args.work for o in w.glob("*-found-out")):
+        maps = survey_maps(out, out.with_name(out.name.removesuffix("-found-out")))
+        if maps is None:
+            continue
+        classes, instances, labels = maps
+        got, ceiling = mean_iou(classes, labels), mean_iou(oracle_instance_classes(instances, labels), labels)
+        if got is None or ceiling is None:
+            continue
+        rows.append((got, ceiling))
+        m = labels > 0
+        np.add.at(conf, (labels[m].astype(np.int64), classes[m].astype(np.int64)), 1)
+        print(f"{out.name:28s} mIoU {got:.3f}  instances given their true class {ceiling:.3f}")
+    if not rows:
+        where = ", ".join(map(str, args.work))
+        raise SystemExit(f"no survey outputs with segmentation.npz and label images under {where}")
+    got, ceiling = np.mean(rows, axis=0)
+    print(f"{len(rows)} surveys: mean mIoU {got:.3f}; the same instances given their true class {ceiling:.3f}")
+    names = [TERRAIN_CLASSES.get(k, str(k))[:6] for k in range(N_CLASSES)]
+    print("pooled confusion, % of each true class's pixels (rows truth, columns predicted):")
+    print(f"{'':>10s} " + " ".join(f"{n:>6s}" for n in names))
+    for t in range(1, N_CLASSES):
+        n = conf[t].sum()
+        if n:
+            print(f"{names[t]:>10s} " + " ".join(f"{100 * conf[t, p] / n:6.0f}" for p in range(N_CLASSES)))
+
+
+if __name__ == "__main__":
+    main()
