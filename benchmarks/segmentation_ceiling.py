@@ -65,11 +65,13 @@ def main() -> None:
     print(f"{len(rows)} surveys: mean mIoU {got:.3f}; the same instances given their true class {ceiling:.3f}")
     names = [TERRAIN_CLASSES.get(k, str(k))[:6] for k in range(N_CLASSES)]
     print("pooled confusion, % of each true class's pixels (rows truth, columns predicted):")
-    print(f"{'':>10s} " + " ".join(f"{n:>6s}" for n in names))
+    print(f"{'':>10s} " + " ".join(f"{n:>6s}" for n in names) + f" {'pixels':>10s}  pooled IoU")
     for t in range(1, N_CLASSES):
         n = conf[t].sum()
         if n:
-            print(f"{names[t]:>10s} " + " ".join(f"{100 * conf[t, p] / n:6.0f}" for p in range(N_CLASSES)))
+            iou = conf[t, t] / (n + conf[:, t].sum() - conf[t, t])
+            print(f"{names[t]:>10s} " + " ".join(f"{100 * conf[t, p] / n:6.0f}" for p in range(N_CLASSES))
+                  + f" {n:10d}  {iou:.2f}")
 
 
 if __name__ == "__main__":
