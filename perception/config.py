@@ -192,7 +192,8 @@ class ZoneConfig(_Section):
                                               "it (collar, lid, headwall: 1 m), its position error (1 m), the "
                                               "UAV's landing error (0.6 m) (m)")
     ugv_half_width_m: Pos = Field(0.3, description="UGV half-width used to inflate obstacles (m)")
-    ugv_min_T: Unit = Field(0.3, description="cells below this T are impassable for the UGV")
+    ugv_min_T: Unit = Field(0.5, description="cells below this T are impassable for the UGV (DESIGN.md: a cell is "
+                             "traversable when T > 0.5)")
     ugv_max_slope_deg: Pos = Field(20.0, description="steepest slope the UGV may drive (deg)")
     ugv_max_path_m: Pos = Field(60.0, description="longest acceptable UGV path (m)")
     ugv_min_turn_radius_m: NonNeg = Field(0.3, description="minimum turning radius of the UGV path (m)")

@@ -42,7 +42,7 @@ def test_yaml_and_toml_load(tmp_path):
         ("traversability:\n  tau: {42: 0.5}\n", "unknown class"),
         ("planner:\n  max_tilt_deg: 95\n", "max_tilt_deg"),
         ("zones: [1, 2\n", "parse"),
-        ("traversability:\n  uncertified_max: 0.3\n", "ugv_min_T"),  # the UGV would drive on vetoed cells
+        ("traversability:\n  uncertified_max: 0.3\nzones:\n  ugv_min_T: 0.3\n", "ugv_min_T"),  # the UGV would drive on vetoed cells
         ("traversability:\n  uncertified_max: 0.5\n", "uncertified_max"),  # would pass the 0.5 veto
     ],
 )

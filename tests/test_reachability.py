@@ -78,12 +78,12 @@ def test_inflation_keeps_half_width_from_obstacles():
 
 
 def test_cost_prefers_high_T():
-    # A wall (y 5..10 m) between start and entrance; round its south end is shorter but over T 0.35.
+    # A wall (y 5..10 m) between start and entrance; round its south end is shorter but over T 0.55.
     T = np.full((60, 60), 0.95)
     cls = np.full((60, 60), 2)
     cls[20:40, 30] = 8
     T[20:40, 30] = 0.0
-    T[:20, :] = 0.35
+    T[:20, :] = 0.55
     tmap = make_map(T, cls)
     target = np.array([12.5, 7.0, 0.0])
     cfg = ZoneConfig(entrance_approach_m=0.5)
@@ -104,6 +104,19 @@ def test_slope_limit_makes_band_impassable():
     assert not p.reachable and "no passable path" in p.reason
     ok = build_reachability(tmap, np.array([2.0, 5.0, 0.0]), ZoneConfig(ugv_max_slope_deg=30.0))
     assert ok.path_from(*cell(17.0, 5.0)).reachable
+
+
+def test_ugv_drives_only_where_the_map_says_traversable():
+    # A band of T 0.4 (known, flat, but below DESIGN.md's traversable T > 0.5) across the way: the
+    # default UGV does not cross it (held-out culverts: the path's last metres over gravel the map
+    # scored 0.5-0.74 were impassable in truth); a config that allows T 0.3 does.
+    T = np.full((40, 80), 0.8)
+    T[:, 40:44] = 0.4
+    tmap = make_map(T)
+    p = build_reachability(tmap, np.array([2.0, 5.0, 0.0]), ZoneConfig()).path_from(*cell(17.0, 5.0))
+    assert not p.reachable and "no passable path" in p.reason
+    lax = build_reachability(tmap, np.array([2.0, 5.0, 0.0]), ZoneConfig(ugv_min_T=0.3))
+    assert lax.path_from(*cell(17.0, 5.0)).reachable
 
 
 def test_grade_along_path_is_checked():
