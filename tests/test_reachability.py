@@ -108,8 +108,9 @@ def test_slope_limit_makes_band_impassable():
 
 def test_ugv_drives_only_where_the_map_says_traversable():
     # A band of T 0.4 (known, flat, but below DESIGN.md's traversable T > 0.5) across the way: the
-    # default UGV does not cross it (held-out culverts: the path's last metres over gravel the map
-    # scored 0.5-0.74 were impassable in truth); a config that allows T 0.3 does.
+    # default UGV does not cross it (held-out culverts: paths that drove up to such ground, and
+    # kept their half-width only from cells below 0.3, ended on gravel impassable in truth); a
+    # config that allows T 0.3 does.
     T = np.full((40, 80), 0.8)
     T[:, 40:44] = 0.4
     tmap = make_map(T)
