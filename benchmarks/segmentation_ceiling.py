@@ -16,28 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mission.evaluation import labelled_segmentation
 from perception.eval_segmentation import mean_iou, oracle_instance_classes
-from perception.groundtruth import read_label
-from perception.resample import resize_nearest
 from perception.segmentation.result import N_CLASSES
 from perception.types import TERRAIN_CLASSES
-
-
-def survey_maps(out: Path, bundle: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(classes, instances, true labels), each (N, H, W), of the frames with a label image."""
-    seg = out / "segmentation.npz"
-    if not seg.is_file():
-        return None
-    with np.load(seg) as s:
-        idx, classes, instances = s["frame_indices"], s["class_maps"], s["instance_maps"]
-    have = [k for k, i in enumerate(idx) if (bundle / "groundtruth" / "labels" / f"{int(i):06d}.png").is_file()]
-    if not have:
-        return None
-    labels = np.stack([read_label(bundle / "groundtruth" / "labels" / f"{int(idx[k]):06d}.png") for k in have])
-    classes, instances = classes[have], instances[have]
-    if classes.shape[1:] != labels.shape[1:]:
-        classes, instances = (resize_nearest(m, *labels.shape[1:]) for m in (classes, instances))
-    return classes, instances, labels
 
 
 def main() -> None:
@@ -47,10 +29,10 @@ def main() -> None:
     conf = np.zeros((N_CLASSES, N_CLASSES), np.int64)
     rows = []
     for out in sorted(o for w in args.work for o in w.glob("*-found-out")):
-        maps = survey_maps(out, out.with_name(out.name.removesuffix("-found-out")))
+        maps = labelled_segmentation(out, out.with_name(out.name.removesuffix("-found-out")) / "groundtruth")
         if maps is None:
             continue
-        classes, instances, labels = maps
+        _, classes, instances, labels = maps
         got, ceiling = mean_iou(classes, labels), mean_iou(oracle_instance_classes(instances, labels), labels)
         if got is None or ceiling is None:
             continue

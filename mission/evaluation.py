@@ -28,7 +28,8 @@ from perception.resample import resize_nearest
 from planner.zone_metrics import zone_group
 
 __all__ = [
-    "ALL_GROUPS", "evaluate_all", "depth_group", "entrance_group", "segmentation_group", "traversability_group",
+    "ALL_GROUPS", "evaluate_all", "depth_group", "entrance_group", "labelled_segmentation", "segmentation_group",
+    "traversability_group",
 ]
 
 
@@ -69,6 +70,25 @@ def entrance_group(inputs: EvalInputs) -> dict[str, MetricValue]:
     return {"entrance_error_m": entrance_error_m(np.asarray(first["xyz"], dtype=np.float64), truth_xyz)}
 
 
+def labelled_segmentation(out_dir: Path, truth_dir: Path
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Frame indices (N,), class and instance maps (N, H, W) resized to the labels, and the true
+    labels (N, H, W) of the frames of ``OUT/segmentation.npz`` that have a label image (None: none)."""
+    seg_path, labels_dir = out_dir / "segmentation.npz", truth_dir / "labels"
+    if not seg_path.is_file() or not labels_dir.is_dir():
+        return None
+    with np.load(seg_path) as seg:
+        idx, classes, instances = seg["frame_indices"], seg["class_maps"], seg["instance_maps"]
+    have = np.array([(labels_dir / f"{int(i):06d}.png").is_file() for i in idx], dtype=bool)
+    if not have.any():
+        return None
+    idx, classes, instances = idx[have], classes[have], instances[have]
+    labels = np.stack([read_label(labels_dir / f"{int(i):06d}.png") for i in idx])
+    if classes.shape[1:] != labels.shape[1:]:  # maps are kept at the segmentation's working resolution
+        classes, instances = (resize_nearest(m, *labels.shape[1:]) for m in (classes, instances))
+    return idx, classes, instances, labels
+
+
 def segmentation_group(inputs: EvalInputs) -> dict[str, MetricValue]:
     """mIoU, temporal id consistency and keyframe ratio from ``OUT/segmentation.npz`` against the
     true label images of the frames that have one (others are left out, never a crash)."""
@@ -78,15 +98,11 @@ def segmentation_group(inputs: EvalInputs) -> dict[str, MetricValue]:
     if not seg_path.is_file() or not (gt / "labels").is_dir():
         return out
     with np.load(seg_path) as seg:
-        idx, classes, instances = seg["frame_indices"], seg["class_maps"], seg["instance_maps"]
         out["keyframe_ratio"] = keyframe_ratio(len(seg["keyframes"]), int(seg["n_frames"]))
-    have = np.array([(gt / "labels" / f"{int(i):06d}.png").is_file() for i in idx], dtype=bool)
-    if not have.any():
+    got = labelled_segmentation(inputs.out_dir, gt)
+    if got is None:
         return out
-    idx, classes, instances = idx[have], classes[have], instances[have]
-    labels = np.stack([read_label(gt / "labels" / f"{int(i):06d}.png") for i in idx])
-    if classes.shape[1:] != labels.shape[1:]:  # maps are kept at the segmentation's working resolution
-        classes, instances = (resize_nearest(m, *labels.shape[1:]) for m in (classes, instances))
+    idx, classes, instances, labels = got
     out["miou"] = mean_iou(classes, labels)
     depth_dir, camera, poses = gt / "depth", gt.parent / "camera.json", gt / "poses.csv"
     if not (depth_dir.is_dir() and camera.is_file() and poses.is_file() and (gt / "terrain.npz").is_file()):
